@@ -1,0 +1,22 @@
+"""Forward models of a release (plumes), sensor likelihoods, priors and scenarios."""
+
+from infomarl.plumes.base import AbstractPlume, AbstractSensor
+from infomarl.plumes.gaussian import GaussianPlume
+from infomarl.plumes.isotropic import IsotropicPlume
+from infomarl.plumes.sensors import GaussianSensor, LogNormalSensor, PoissonSensor, ThresholdSensor
+from infomarl.plumes.source import PARAM_NAMES, Scenario, SourceParams, SourcePrior
+
+__all__ = [
+    "AbstractPlume",
+    "AbstractSensor",
+    "GaussianPlume",
+    "IsotropicPlume",
+    "GaussianSensor",
+    "LogNormalSensor",
+    "PoissonSensor",
+    "ThresholdSensor",
+    "PARAM_NAMES",
+    "Scenario",
+    "SourceParams",
+    "SourcePrior",
+]

@@ -1,0 +1,60 @@
+"""Abstract interfaces of forward models (plumes) and sensors."""
+
+from __future__ import annotations
+
+import abc
+from typing import TYPE_CHECKING, ClassVar
+
+import equinox as eqx
+import numpyro.distributions as dist
+
+from infomarl.types import Array, ArrayLike, PRNGKey
+
+if TYPE_CHECKING:
+    from infomarl.plumes.source import SourceParams
+
+__all__ = ["AbstractPlume", "AbstractSensor"]
+
+
+class AbstractPlume(eqx.Module):
+    """A forward model: the mean signal a sensor at ``xy`` sees from a source ``params``.
+
+    Subclasses implement :meth:`mean` for one source (scalar fields of ``SourceParams``) and
+    positions ``xy[..., 2]`` (m); batching over sources is ``jax.vmap``.
+    """
+
+    @abc.abstractmethod
+    def mean(self, params: SourceParams, xy: ArrayLike) -> Array:
+        """Mean signal at ``xy[..., 2]`` (m) from the source ``params``; shape ``xy.shape[:-1]``."""
+
+
+class AbstractSensor(eqx.Module):
+    """A measurement model ``p(y | mean)`` around the plume's mean signal.
+
+    Each concrete sensor defines :meth:`distribution`, a numpyro distribution of one
+    measurement given the mean signal, which is the single definition used by
+    :meth:`log_likelihood`, :meth:`sample` and ``Scenario.numpyro_model``.
+    """
+
+    #: ``True`` for sensors whose outcomes are integers (counts, detections).
+    discrete: ClassVar[bool] = False
+
+    @abc.abstractmethod
+    def distribution(self, mean: ArrayLike) -> dist.Distribution:
+        """Numpyro distribution of a measurement given the plume's mean signal ``mean``."""
+
+    @abc.abstractmethod
+    def check_measurement(self, y: ArrayLike, name: str = "y") -> None:
+        """Raise ``ValueError``/``TypeError`` (naming ``name``) if concrete ``y`` is invalid."""
+
+    def log_likelihood(self, y: ArrayLike, mean: ArrayLike) -> Array:
+        """Elementwise ``log p(y | mean)``; broadcasting ``y`` against ``mean``."""
+        return self.distribution(mean).log_prob(y)
+
+    def sample(self, key: PRNGKey, mean: ArrayLike) -> Array:
+        """Draw one measurement per element of ``mean``."""
+        return self.distribution(mean).sample(key)
+
+    def noise_std(self, mean: ArrayLike) -> Array:
+        """Standard deviation of a measurement given ``mean`` (for 1-sigma bands in plots)."""
+        return self.distribution(mean).variance ** 0.5
