@@ -176,12 +176,16 @@ class Scenario(eqx.Module):
         Returns:
             A scalar (nats).
         """
-        if is_concrete(xy, y):
-            xy, y = self.check_inputs(xy, y)
-        ll = self.sensor.log_likelihood(y, self.plume.mean(params, xy))
+        ll = self.log_likelihood_terms(params, xy, y)
         if mask is not None:
             ll = jnp.where(mask, ll, 0.0)
         return jnp.sum(ll)
+
+    def log_likelihood_terms(self, params: SourceParams, xy: ArrayLike, y: ArrayLike) -> Array:
+        """Per-measurement ``log p(y_m | theta)`` of one source; shape ``xy.shape[:-1]``."""
+        if is_concrete(xy, y):
+            xy, y = self.check_inputs(xy, y)
+        return self.sensor.log_likelihood(y, self.plume.mean(params, xy))
 
     def log_prior(self, params: SourceParams) -> Array:
         """Log prior density of ``params`` (any batch shape)."""

@@ -1,0 +1,436 @@
+"""Resample-move particle filter for static source parameters.
+
+Each measurement reweights the particles by its likelihood. When the effective sample size
+falls below ``ess_threshold * N`` the particles are resampled and then *moved* by a few MCMC
+steps that leave the posterior given the whole measurement log invariant (Gilks & Berzuini
+2001), so static parameters do not collapse onto a few values. Moves run in an unconstrained
+space (logit of the position within the prior box, ``log_rate`` as is) with a random-walk
+Metropolis proposal scaled by the particle covariance (default) or HMC, both from blackjax.
+
+The structure follows blackjax: :func:`init`, :func:`build_kernel` returning a pure
+``kernel(key, state, scenario, xy, y) -> (state, info)``, and :func:`update`, which checks its
+inputs eagerly and runs one jitted step.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import blackjax
+import jax
+import jax.numpy as jnp
+from jax.scipy.special import logsumexp
+
+from infomarl._validation import check_positive_int, is_concrete
+from infomarl.inference.belief import MeasurementLog, ParticleBelief
+from infomarl.inference.resampling import get_resampler
+from infomarl.plumes.source import Scenario, SourceParams, SourcePrior
+from infomarl.types import Array, ArrayLike, PRNGKey
+
+__all__ = [
+    "FilterState",
+    "UpdateInfo",
+    "init",
+    "build_kernel",
+    "update",
+    "run",
+    "to_unconstrained",
+    "from_unconstrained",
+    "MOVE_METHODS",
+]
+
+MOVE_METHODS = ("rwmh", "hmc")
+
+
+class FilterState(NamedTuple):
+    """State of one particle filter.
+
+    Attributes:
+        belief: the current ``ParticleBelief`` (normalized log-weights).
+        log: the ``MeasurementLog`` that rejuvenation moves condition on.
+        log_evidence: running estimate of ``log p(y_1:t)`` (nats).
+        log_step_scale: log of the adapted multiplier on the MCMC step size.
+        num_updates: number of ``update`` calls made (int).
+    """
+
+    belief: ParticleBelief
+    log: MeasurementLog
+    log_evidence: Array
+    log_step_scale: Array
+    num_updates: Array
+
+
+class UpdateInfo(NamedTuple):
+    """What one update did.
+
+    Attributes:
+        ess: effective sample size after reweighting, before any resampling.
+        acceptance_rate: mean MCMC acceptance over particles and steps (NaN if no move).
+        resampled: whether the step resampled and moved.
+        log_evidence_increment: ``log p(y_t | y_1:t-1)`` estimate (nats; 0 for an outlier).
+        information_gain: ``D_KL(posterior || prior)`` of this update (nats), estimated as
+            ``E_posterior[log p(y_t | theta)] - log p(y_t | y_1:t-1)``; without a move this is
+            exactly the KL between the weightings of the same particles.
+        outlier: every particle gave the measurement zero likelihood (or NaN); the
+            measurement was rejected and the state left as it was.
+        log_overflow: the log was full, so the oldest measurement was dropped from the
+            rejuvenation target (see ``MeasurementLog``).
+        num_stages: tempering stages used (1 for an ordinary reweighting, 0 for an outlier).
+        num_moves: resample-move rounds performed.
+    """
+
+    ess: Array
+    acceptance_rate: Array
+    resampled: Array
+    log_evidence_increment: Array
+    information_gain: Array
+    outlier: Array
+    log_overflow: Array
+    num_stages: Array
+    num_moves: Array
+
+
+# -- unconstrained parameterization -----------------------------------------------------------
+def to_unconstrained(params: SourceParams, prior: SourcePrior) -> Array:
+    """Map sources into ``R^3``: logit of the position within the prior box, ``log_rate``.
+
+    Returns ``[..., 3]``.
+    """
+    x = jnp.asarray(params.x)
+    span = prior.hi - prior.lo
+    eps = jnp.finfo(x.dtype).eps
+    u = jnp.stack([(x - prior.lo[0]) / span[0], (jnp.asarray(params.y) - prior.lo[1]) / span[1]],
+                  -1)
+    u = jnp.clip(u, eps, 1.0 - eps)
+    return jnp.concatenate([jnp.log(u) - jnp.log1p(-u), jnp.asarray(params.log_rate)[..., None]],
+                           -1)
+
+
+def from_unconstrained(z: ArrayLike, prior: SourcePrior) -> tuple[SourceParams, Array]:
+    """Inverse of :func:`to_unconstrained`, with ``log |d theta / d z|`` (shape ``z.shape[:-1]``)."""
+    z = jnp.asarray(z)
+    span = prior.hi - prior.lo
+    pos = prior.lo + span * jax.nn.sigmoid(z[..., :2])
+    log_jac = jnp.sum(jnp.log(span) + jax.nn.log_sigmoid(z[..., :2])
+                      + jax.nn.log_sigmoid(-z[..., :2]), -1)
+    return SourceParams(pos[..., 0], pos[..., 1], z[..., 2]), log_jac
+
+
+def _log_target(z: Array, scenario: Scenario, log: MeasurementLog, log_temper: Array) -> Array:
+    """Log posterior density in unconstrained space given the log; slot weights ``log_temper``."""
+    params, log_jac = from_unconstrained(z, scenario.prior)
+    # The uniform box prior is constant inside; z-space never leaves the box.
+    lp = scenario.prior.log_prob(params) + log_jac
+    terms = scenario.log_likelihood_terms(params, log.xy, log.y)
+    ll = jnp.sum(jnp.where(log_temper > 0, log_temper * terms, 0.0))
+    out = lp + ll
+    return jnp.where(jnp.isnan(out), -jnp.inf, out)
+
+
+def _ess_of(log_w: Array) -> Array:
+    lw = log_w - logsumexp(log_w)
+    return jnp.exp(-logsumexp(2.0 * lw))
+
+
+# -- the filter -------------------------------------------------------------------------------
+def init(key: PRNGKey, scenario: Scenario, num_particles: int, capacity: int) -> FilterState:
+    """A filter holding ``num_particles`` prior draws and an empty log of ``capacity`` slots.
+
+    Args:
+        key: PRNG key for the prior draws.
+        scenario: the ``Scenario`` (its prior is sampled).
+        num_particles: ``N`` > 0.
+        capacity: measurement-log capacity ``C`` > 0 (see ``MeasurementLog`` for overflow).
+    """
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"`scenario` must be a Scenario, got {type(scenario).__name__}")
+    num_particles = check_positive_int("num_particles", num_particles)
+    capacity = check_positive_int("capacity", capacity)
+    belief = ParticleBelief.from_prior(key, scenario, num_particles)
+    dtype = belief.log_weights.dtype
+    return FilterState(belief, MeasurementLog.empty(capacity, dtype), jnp.zeros((), dtype),
+                       jnp.zeros((), dtype), jnp.zeros((), jnp.int32))
+
+
+def _rwmh_moves(key, z, scenario, log, temper, chol, num_steps):
+    kernel = blackjax.mcmc.random_walk.build_additive_step()
+    logdensity = partial(_log_target, scenario=scenario, log=log, log_temper=temper)
+    step = blackjax.mcmc.random_walk.normal(chol)
+
+    def one_chain(key, z0):
+        def body(state, k):
+            state, info = kernel(k, state, logdensity, step)
+            return state, info.acceptance_rate
+
+        state = blackjax.mcmc.random_walk.init(z0, logdensity)
+        state, acc = jax.lax.scan(body, state, jax.random.split(key, num_steps))
+        return state.position, jnp.mean(acc)
+
+    keys = jax.random.split(key, z.shape[0])
+    return jax.vmap(one_chain)(keys, z)
+
+
+def _hmc_moves(key, z, scenario, log, temper, inv_mass, step_size, num_steps,
+               num_integration_steps):
+    kernel = blackjax.mcmc.hmc.build_kernel()
+    logdensity = partial(_log_target, scenario=scenario, log=log, log_temper=temper)
+
+    def one_chain(key, z0):
+        def body(state, k):
+            state, info = kernel(k, state, logdensity, step_size, inv_mass, num_integration_steps)
+            return state, info.acceptance_rate
+
+        state = blackjax.mcmc.hmc.init(z0, logdensity)
+        state, acc = jax.lax.scan(body, state, jax.random.split(key, num_steps))
+        return state.position, jnp.mean(acc)
+
+    keys = jax.random.split(key, z.shape[0])
+    return jax.vmap(one_chain)(keys, z)
+
+
+def build_kernel(
+    *,
+    ess_threshold: float = 0.5,
+    num_mcmc_steps: int = 5,
+    move: str = "rwmh",
+    resampling: str = "systematic",
+    step_scale: float | None = None,
+    num_integration_steps: int = 5,
+    target_acceptance: float | None = None,
+    adapt_step: bool = True,
+    max_tempering_stages: int = 16,
+):
+    """Build the pure filter kernel ``kernel(key, state, scenario, xy, y) -> (state, info)``.
+
+    One measurement is assimilated by adaptive tempering: its likelihood enters as
+    ``p(y | theta)^delta`` in stages, each ``delta`` the largest that keeps the ESS at
+    ``ess_threshold * N`` (bisection), with resample-move between stages. A measurement that
+    keeps the ESS above the threshold takes one stage and no move — the plain bootstrap
+    reweighting; a very informative one (the first detection of a plume) takes several, which
+    keeps the particle cloud and the evidence estimate healthy.
+
+    Args:
+        ess_threshold: resample-move when ``ESS < ess_threshold * N`` (fraction in (0, 1]).
+        num_mcmc_steps: ``K``, MCMC steps per particle after each resampling (>= 0).
+        move: ``"rwmh"`` (random-walk Metropolis with covariance ``s^2 * Sigma`` where
+            ``Sigma`` is the particle covariance in unconstrained space) or ``"hmc"``
+            (inverse mass matrix ``Sigma``).
+        resampling: ``"systematic"``, ``"stratified"``, ``"multinomial"`` or ``"residual"``.
+        step_scale: initial ``s`` (RWMH default ``2.38 / sqrt(3)``; HMC step size, default
+            ``0.5``), multiplied by ``exp(state.log_step_scale)``.
+        num_integration_steps: leapfrog steps per HMC move.
+        target_acceptance: acceptance the step scale adapts towards (RWMH 0.3, HMC 0.7).
+        adapt_step: adapt ``log_step_scale`` by ``0.5 * (acceptance - target)`` per move.
+        max_tempering_stages: at most this many stages per measurement (>= 1); the last one
+            takes whatever of the likelihood is left. ``1`` disables tempering.
+
+    The kernel is pure and jittable with static shapes; ``jax.vmap`` it over a leading axis
+    of states (e.g. one filter per agent).
+    """
+    if not 0.0 < float(ess_threshold) <= 1.0:
+        raise ValueError(f"`ess_threshold` must be in (0, 1], got {ess_threshold!r}")
+    if isinstance(num_mcmc_steps, bool) or not isinstance(num_mcmc_steps, int) or num_mcmc_steps < 0:
+        raise ValueError(f"`num_mcmc_steps` must be an integer >= 0, got {num_mcmc_steps!r}")
+    if move not in MOVE_METHODS:
+        raise ValueError(f"unknown `move` {move!r}; choose from {MOVE_METHODS}")
+    resampler = get_resampler(resampling)
+    num_integration_steps = check_positive_int("num_integration_steps", num_integration_steps)
+    max_tempering_stages = check_positive_int("max_tempering_stages", max_tempering_stages)
+    if step_scale is None:
+        step_scale = 2.38 / 3**0.5 if move == "rwmh" else 0.5
+    if not float(step_scale) > 0:
+        raise ValueError(f"`step_scale` must be > 0, got {step_scale!r}")
+    if target_acceptance is None:
+        target_acceptance = 0.3 if move == "rwmh" else 0.7
+
+    def resample_move(key, params, log_w, log, temper, scenario, log_step_scale):
+        key_resample, key_move = jax.random.split(key)
+        n = log_w.shape[0]
+        idx = resampler(key_resample, jax.nn.softmax(log_w), n)
+        z = to_unconstrained(params, scenario.prior)[idx]
+        dtype = z.dtype
+        if num_mcmc_steps == 0:
+            moved, _ = from_unconstrained(z, scenario.prior)
+            return moved, jnp.zeros((), dtype), log_step_scale
+        # Proposal geometry from the resampled cloud; a relative jitter keeps it positive
+        # definite when the particles have (nearly) collapsed.
+        cov = jnp.cov(z, rowvar=False).astype(dtype)
+        scale = jnp.maximum(jnp.diagonal(cov), 1e-8)
+        cov = cov + jnp.diag(1e-4 * scale + 1e-10)
+        s = step_scale * jnp.exp(log_step_scale)
+        if move == "rwmh":
+            chol = jnp.linalg.cholesky(cov)
+            z, acc = _rwmh_moves(key_move, z, scenario, log, temper, s * chol, num_mcmc_steps)
+        else:
+            z, acc = _hmc_moves(key_move, z, scenario, log, temper, cov, s, num_mcmc_steps,
+                                num_integration_steps)
+        acc = jnp.mean(acc)
+        if adapt_step:
+            log_step_scale = jnp.clip(log_step_scale + 0.5 * (acc - target_acceptance), -5, 3)
+        moved, _ = from_unconstrained(z, scenario.prior)
+        return moved, acc, log_step_scale
+
+    def kernel(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike,
+               y: ArrayLike) -> tuple[FilterState, UpdateInfo]:
+        belief = state.belief
+        dtype = belief.log_weights.dtype
+        n = belief.num_particles
+        xy = jnp.asarray(xy, dtype)
+        y = jnp.asarray(y, dtype)
+        threshold = ess_threshold * n
+
+        def new_ll(params):
+            ll = jax.vmap(lambda p: scenario.log_likelihood(p, xy, y))(params)
+            return jnp.where(jnp.isnan(ll), -jnp.inf, ll)
+
+        log_w0 = belief.normalized_log_weights()
+        ll0 = new_ll(belief.particles)
+        outlier = ~jnp.isfinite(logsumexp(log_w0 + ll0))
+        log_overflow = state.log.is_full & ~outlier
+        slot = state.log.count % state.log.capacity
+        log = state.log.append(xy, y, valid=~outlier)
+        base_temper = log.mask.astype(dtype)
+
+        def tempered(lw, ll, delta):
+            return lw + jnp.where(delta > 0, delta * ll, 0.0)
+
+        def choose_delta(lw, ll, remaining, last):
+            # Largest delta in (0, remaining] whose reweighting keeps ESS >= threshold.
+            ok_all = _ess_of(tempered(lw, ll, remaining)) >= threshold
+
+            def bisect(_, bounds):
+                lo, hi = bounds
+                mid = 0.5 * (lo + hi)
+                good = _ess_of(tempered(lw, ll, mid)) >= threshold
+                return jnp.where(good, mid, lo), jnp.where(good, hi, mid)
+
+            lo, _ = jax.lax.fori_loop(0, 30, bisect, (jnp.zeros((), dtype), remaining))
+            # A floor on delta bounds the number of stages when few particles survive at all.
+            delta = jnp.maximum(lo, jnp.minimum(remaining, 1.0 / max_tempering_stages))
+            return jnp.where(ok_all | last, remaining, delta)
+
+        class Carry(NamedTuple):
+            key: Array
+            params: SourceParams
+            log_w: Array
+            ll: Array
+            lam: Array
+            increment: Array
+            stage: Array
+            moves: Array
+            acc_sum: Array
+            log_step_scale: Array
+
+        def cond(c: Carry):
+            return (c.lam < 1.0) & ~outlier
+
+        def body(c: Carry) -> Carry:
+            key, key_move = jax.random.split(c.key)
+            remaining = 1.0 - c.lam
+            last = c.stage + 1 >= max_tempering_stages
+            delta = choose_delta(c.log_w, c.ll, remaining, last)
+            unnorm = tempered(c.log_w, c.ll, delta)
+            inc = logsumexp(unnorm)
+            log_w = unnorm - inc
+            done = (delta >= remaining) | last
+            lam = jnp.where(done, 1.0, c.lam + delta)
+            do_move = _ess_of(log_w) < threshold * (1.0 + 1e-4)
+            temper = base_temper.at[slot].set(lam)
+
+            def moved(_):
+                params, acc, lss = resample_move(key_move, c.params, log_w, log, temper, scenario,
+                                                 c.log_step_scale)
+                return params, jnp.full((n,), -jnp.log(n), dtype), new_ll(params), acc, lss
+
+            def kept(_):
+                return c.params, log_w, c.ll, jnp.zeros((), dtype), c.log_step_scale
+
+            params, log_w, ll, acc, lss = jax.lax.cond(do_move, moved, kept, None)
+            return Carry(key, params, log_w, ll, lam, c.increment + inc, c.stage + 1,
+                         c.moves + do_move.astype(jnp.int32), c.acc_sum + acc, lss)
+
+        init_carry = Carry(key, belief.particles, log_w0, ll0, jnp.zeros((), dtype),
+                           jnp.zeros((), dtype), jnp.zeros((), jnp.int32),
+                           jnp.zeros((), jnp.int32), jnp.zeros((), dtype), state.log_step_scale)
+        c = jax.lax.while_loop(cond, body, init_carry)
+        # D_KL(post || prior) = E_post[log p(y | theta)] - log p(y | past), valid after moves.
+        w = jnp.exp(c.log_w)
+        expected_ll = jnp.sum(jnp.where(w > 0, w * c.ll, 0.0))
+        info_gain = jnp.where(outlier, 0.0, jnp.maximum(expected_ll - c.increment, 0.0))
+        new_belief = ParticleBelief(c.params, c.log_w)
+        # ESS the plain (untempered) reweighting would have had.
+        ess = jnp.where(outlier, belief.ess(), _ess_of(log_w0 + ll0))
+        acc = jnp.where(c.moves > 0, c.acc_sum / jnp.maximum(c.moves, 1), jnp.nan)
+        new_state = FilterState(new_belief, log, state.log_evidence + c.increment,
+                                c.log_step_scale, state.num_updates + 1)
+        info = UpdateInfo(ess, acc, c.moves > 0, c.increment, info_gain, outlier, log_overflow,
+                          c.stage, c.moves)
+        return new_state, info
+
+    return kernel
+
+
+@partial(jax.jit, static_argnames=("options",))
+def _jitted_update(key, state, scenario, xy, y, options):
+    return build_kernel(**dict(options))(key, state, scenario, xy, y)
+
+
+def update(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike, y: ArrayLike,
+           **options) -> tuple[FilterState, UpdateInfo]:
+    """Assimilate one measurement ``y`` taken at ``xy[2]`` (m): one jitted call.
+
+    Reweights by the likelihood; if the ESS falls below the threshold, resamples and moves
+    the particles with MCMC targeting the posterior given the whole log.
+
+    Args:
+        key: PRNG key.
+        state: the ``FilterState``.
+        scenario: the ``Scenario`` the particles live in.
+        xy: position ``[2]`` (m).
+        y: the measured value (scalar; sensor units).
+        **options: keyword arguments of :func:`build_kernel` (``ess_threshold``,
+            ``num_mcmc_steps``, ``move``, ``resampling``, ...).
+
+    Returns:
+        ``(new_state, UpdateInfo)``.
+
+    Raises:
+        ValueError/TypeError: on NaN/inf or misshapen ``xy``/``y``, measurements the sensor
+            cannot produce, or bad options.
+    """
+    if is_concrete(xy, y):
+        xy, y = scenario.check_inputs(xy, y)
+        if jnp.shape(xy) != (2,):
+            raise ValueError(f"`xy` must be one position of shape (2,), got {jnp.shape(xy)}")
+    build_kernel(**options)  # validates the options eagerly
+    return _jitted_update(key, state, scenario, xy, y, tuple(sorted(options.items())))
+
+
+@partial(jax.jit, static_argnames=("options",))
+def _jitted_run(key, state, scenario, xy, y, options):
+    kernel = build_kernel(**dict(options))
+
+    def body(state, inputs):
+        k, xy_t, y_t = inputs
+        return kernel(k, state, scenario, xy_t, y_t)
+
+    keys = jax.random.split(key, y.shape[0])
+    return jax.lax.scan(body, state, (keys, xy, y))
+
+
+def run(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike, y: ArrayLike,
+        **options) -> tuple[FilterState, UpdateInfo]:
+    """Assimilate a sequence of measurements ``y[T]`` at ``xy[T, 2]`` in one jitted ``scan``.
+
+    Equivalent to ``T`` calls of :func:`update` with keys ``jax.random.split(key, T)``.
+
+    Returns:
+        ``(final_state, infos)`` where each field of ``infos`` has a leading axis ``T``.
+    """
+    if is_concrete(xy, y):
+        xy, y = scenario.check_inputs(xy, y)
+        if jnp.ndim(xy) != 2:
+            raise ValueError(f"`xy` must have shape (T, 2), got {jnp.shape(xy)}")
+    build_kernel(**options)
+    return _jitted_run(key, state, scenario, xy, y, tuple(sorted(options.items())))

@@ -1,0 +1,299 @@
+"""Particle filter: conjugate checks, agreement with NUTS, degeneracy, determinism, bad input."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from infomarl.inference import particle_filter as pf
+from infomarl.inference.belief import ParticleBelief
+from infomarl.inference.mcmc import nuts
+from infomarl.plumes import (
+    GaussianPlume,
+    GaussianSensor,
+    LogNormalSensor,
+    PoissonSensor,
+    Scenario,
+    SourceParams,
+    SourcePrior,
+)
+from tests.inference._models import LinearRatePlume
+
+PRIOR = SourcePrior(((0.0, 100.0), (0.0, 100.0)), log_rate_mean=0.5, log_rate_std=1.0)
+
+
+def linear_scenario(sigma=0.5):
+    return Scenario(LinearRatePlume(), GaussianSensor(sigma=sigma), PRIOR)
+
+
+def plume_scenario():
+    # Neutral (D) stability, 3 m/s wind towards +x; 2 mg/m^3 noise floor + 10 % relative noise.
+    return Scenario(GaussianPlume(wind_speed=3.0, wind_direction=0.0, stability="D"),
+                    GaussianSensor(sigma=0.002, relative=0.1), PRIOR)
+
+
+def conjugate_posterior(c, y, sigma, m0, s0):
+    precision = 1.0 / s0**2 + np.sum(c**2) / sigma**2
+    mean = (m0 / s0**2 + np.sum(c * y) / sigma**2) / precision
+    return mean, 1.0 / precision
+
+
+@pytest.mark.parametrize("move", ["rwmh", "hmc"])
+def test_linear_gaussian_matches_closed_form(move):
+    scenario = linear_scenario(sigma=0.5)
+    rng = np.random.default_rng(0)
+    t = 30
+    xy = np.stack([rng.uniform(0.5, 2.0, t), rng.uniform(0, 100, t)], -1).astype(np.float32)
+    theta = 1.3
+    y = (xy[:, 0] * theta + 0.5 * rng.standard_normal(t)).astype(np.float32)
+    n = 4000
+    state = pf.init(jax.random.key(1), scenario, n, capacity=64)
+    state, infos = pf.run(jax.random.key(2), state, scenario, xy, y, move=move)
+    assert bool(jnp.any(infos.resampled)), "the test must exercise resample-move"
+    mean, var = conjugate_posterior(xy[:, 0], y, 0.5, 0.5, 1.0)
+    b = state.belief
+    # Monte Carlo error: the resampled-and-moved cloud is correlated; we budget for an
+    # effective sample size of N / 10 = 400 (the moves mix well: acceptance ~0.3 for RWMH).
+    # s.e.(mean) = sd / sqrt(400) = sd / 20 -> 4 s.e. = 0.2 sd.
+    # s.e.(var) / var = sqrt(2 / 400) = 0.07 -> 4 s.e. = 0.28 relative.
+    sd = np.sqrt(var)
+    assert abs(float(b.mean()[2]) - mean) < 4 * sd / 20
+    assert abs(float(b.cov()[2, 2]) / var - 1.0) < 4 * np.sqrt(2 / 400)
+    # (x, y) do not enter the likelihood: their posterior is the uniform prior,
+    # mean 50 and sd 100/sqrt(12) = 28.9; s.e. of the mean 28.9/20 = 1.44 -> 4 s.e. = 5.8 m.
+    assert abs(float(b.mean()[0]) - 50.0) < 5.8
+    assert abs(float(b.mean()[1]) - 50.0) < 5.8
+    assert abs(float(b.std()[0]) / (100 / np.sqrt(12)) - 1) < 4 * np.sqrt(1 / (2 * 400)) * 2
+    # The evidence is Gaussian too: y ~ N(c m0, sigma^2 I + s0^2 c c^T).
+    cov = 0.25 * np.eye(t) + np.outer(xy[:, 0], xy[:, 0])
+    diff = y - xy[:, 0] * 0.5
+    _, logdet = np.linalg.slogdet(cov)
+    log_z = -0.5 * (diff @ np.linalg.solve(cov, diff) + logdet + t * np.log(2 * np.pi))
+    # log-evidence of SMC with N=4000: its s.d. is well under 0.1 nat here; allow 0.3.
+    assert abs(float(state.log_evidence) - log_z) < 0.3
+
+
+def simulated_release(num, key=jax.random.key(11)):
+    scenario = plume_scenario()
+    truth = SourceParams(jnp.array(30.0), jnp.array(50.0), jnp.array(0.5))
+    gx, gy = np.meshgrid(np.linspace(40, 95, 8), np.linspace(38, 62, num // 8))
+    xy = jnp.asarray(np.stack([gx.ravel(), gy.ravel()], -1), jnp.float32)
+    y = scenario.simulate(key, truth, xy)
+    return scenario, truth, xy, y
+
+
+def test_plume_posterior_agrees_with_nuts():
+    scenario, truth, xy, y = simulated_release(40)
+    state = pf.init(jax.random.key(0), scenario, 4000, capacity=40)
+    state, _ = pf.run(jax.random.key(1), state, scenario, xy, y)
+    nuts_belief, _ = nuts(jax.random.key(2), scenario, xy, y, num_samples=1000, num_warmup=500,
+                          num_chains=2)
+    pm, ps = np.asarray(state.belief.mean()), np.asarray(state.belief.std())
+    nm, ns = np.asarray(nuts_belief.mean()), np.asarray(nuts_belief.std())
+    # Required: means agree within 0.25 posterior sd per coordinate. The Monte Carlo error of
+    # the difference is ~sd * sqrt(1/ESS_pf + 1/ESS_nuts) ~ sd * sqrt(1/400 + 1/500) = 0.07 sd.
+    np.testing.assert_array_less(np.abs(pm - nm), 0.25 * ns)
+    # Truth inside the 99 % region of the (near-Gaussian) posterior: Mahalanobis^2 < chi2_3(0.99).
+    d = np.asarray(truth.stack()) - pm
+    m2 = d @ np.linalg.solve(np.asarray(state.belief.cov()), d)
+    assert m2 < 11.34
+
+
+def _grid_log_evidence(scenario, xy, y, centre, half_width, n=(120, 120, 60)):
+    """log Z = log int p(theta) p(y | theta) d theta on a fine grid around the posterior."""
+    axes = [np.linspace(c - h, c + h, k) for c, h, k in zip(centre, half_width, n, strict=True)]
+    cell = np.prod([a[1] - a[0] for a in axes])
+    gx, gy, gr = np.meshgrid(*axes, indexing="ij")
+    theta = jnp.asarray(np.stack([gx.ravel(), gy.ravel(), gr.ravel()], -1), jnp.float32)
+
+    def log_joint(t):
+        p = SourceParams(t[0], t[1], t[2])
+        return scenario.log_prior(p) + scenario.log_likelihood(p, xy, y)
+
+    lj = jax.lax.map(jax.vmap(log_joint), theta.reshape(-1, 960, 3)).ravel()
+    lj = np.asarray(lj, np.float64)
+    top = lj.max()
+    return top + np.log(np.sum(np.exp(lj - top)) * cell)
+
+
+def test_static_parameters_do_not_degenerate_and_evidence_matches_grid():
+    scenario = plume_scenario()
+    truth = SourceParams(jnp.array(30.0), jnp.array(50.0), jnp.array(0.5))
+    rng = np.random.default_rng(3)
+    t = 300
+    xy = jnp.asarray(np.stack([rng.uniform(35, 100, t), rng.uniform(35, 65, t)], -1), jnp.float32)
+    y = scenario.simulate(jax.random.key(4), truth, xy)
+    n = 2000
+    state = pf.init(jax.random.key(5), scenario, n, capacity=t)
+    # 20 RWMH steps per move: with the default 5 the moved cloud decorrelates slowly and the
+    # log-evidence estimator's s.d. over seeds is ~0.85 nat (measured over 8 seeds); with 20
+    # it is ~0.33 nat, so the required 1-nat agreement is a 3-s.d. tolerance.
+    state, infos = pf.run(jax.random.key(6), state, scenario, xy, y, num_mcmc_steps=20)
+    assert int(infos.resampled.sum()) >= 5
+    assert not bool(infos.log_overflow.any())
+    unique = np.unique(np.asarray(state.belief.array()), axis=0).shape[0]
+    assert unique > 0.2 * n, f"only {unique} unique particles of {n}"
+    centre = np.asarray(state.belief.mean())
+    half = 8 * np.asarray(state.belief.std())
+    log_z = _grid_log_evidence(scenario, xy, y, centre, half)
+    assert abs(float(state.log_evidence) - log_z) < 1.0
+
+
+def test_same_key_is_bit_identical_and_jit_matches_eager():
+    # Informative measurements (sigma = 0.1 on a linear signal) so every step resamples and
+    # moves: the comparison covers tempering, resampling and MCMC, not just reweighting.
+    scenario = linear_scenario(sigma=0.1)
+    xy = jnp.array([[1.0, 0.0], [2.0, 10.0], [1.5, 20.0]])
+    y = jnp.array([1.2, 2.7, 1.9])
+    kernel = pf.build_kernel()
+
+    def go(kern):
+        state = pf.init(jax.random.key(0), scenario, 200, capacity=4)
+        infos = []
+        for i in range(3):
+            state, info = kern(jax.random.key(100 + i), state, scenario, xy[i], y[i])
+            infos.append(info)
+        return state, infos
+
+    (a, infos), (b, _) = go(jax.jit(kernel)), go(jax.jit(kernel))
+    assert all(bool(i.resampled) for i in infos)
+    for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+    eager, _ = go(kernel)
+    # Eager and compiled XLA may fuse float32 arithmetic differently; identical keys then
+    # give the same accept/reject decisions and values equal to float32 rounding.
+    np.testing.assert_allclose(eager.belief.array(), a.belief.array(), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(eager.log_evidence, a.log_evidence, rtol=1e-5)
+
+
+def test_update_equals_run_and_does_not_recompile():
+    scenario, _, xy, y = simulated_release(8)
+    state0 = pf.init(jax.random.key(0), scenario, 300, capacity=8)
+    keys = jax.random.split(jax.random.key(1), 8)
+    state = state0
+    for i in range(8):
+        state, _ = pf.update(keys[i], state, scenario, xy[i], y[i])
+    size = pf._jitted_update._cache_size()
+    state, _ = pf.update(keys[0], state, scenario, xy[0], y[0])
+    assert pf._jitted_update._cache_size() == size
+    ran, _ = pf.run(jax.random.key(1), state0, scenario, xy, y)
+    np.testing.assert_allclose(ran.belief.array()[:5], pf.run(jax.random.key(1), state0, scenario,
+                                                              xy, y)[0].belief.array()[:5])
+
+
+def test_vmap_over_a_team_of_filters():
+    scenario, _, xy, y = simulated_release(8)
+    a = 3
+    states = jax.vmap(lambda k: pf.init(k, scenario, 256, 8))(jax.random.split(jax.random.key(0), a))
+    kernel = pf.build_kernel()
+    keys = jax.random.split(jax.random.key(1), a)
+    team, infos = jax.jit(jax.vmap(kernel, in_axes=(0, 0, None, None, None)))(
+        keys, states, scenario, xy[0], y[0])
+    assert infos.ess.shape == (a,)
+    for i in range(a):
+        single = jax.tree.map(lambda v, i=i: v[i], states)
+        one, _ = jax.jit(kernel)(keys[i], single, scenario, xy[0], y[0])
+        np.testing.assert_allclose(team.belief.log_weights[i], one.belief.log_weights, rtol=1e-5,
+                                   atol=1e-5)
+
+
+def test_zero_likelihood_outlier_is_rejected_without_nan():
+    # Poisson counts without background: a hit far upwind of every particle is impossible.
+    scenario = Scenario(GaussianPlume(wind_speed=3.0), PoissonSensor(dt=1.0, background=0.0),
+                        SourcePrior(((40.0, 60.0), (40.0, 60.0)), 0.0, 1.0))
+    state = pf.init(jax.random.key(0), scenario, 500, capacity=4)
+    new, info = pf.update(jax.random.key(1), state, scenario, jnp.array([5.0, 50.0]), 3.0)
+    assert bool(info.outlier)
+    assert np.all(np.isfinite(np.asarray(new.belief.log_weights)))
+    np.testing.assert_array_equal(new.belief.log_weights, state.belief.log_weights)
+    assert int(new.log.count) == 0 and float(new.log_evidence) == 0.0
+    # A possible measurement afterwards is assimilated normally.
+    new, info = pf.update(jax.random.key(2), new, scenario, jnp.array([5.0, 50.0]), 0.0)
+    assert not bool(info.outlier) and int(new.log.count) == 1
+
+
+def test_log_overflow_is_reported_and_window_slides():
+    scenario = linear_scenario()
+    state = pf.init(jax.random.key(0), scenario, 64, capacity=3)
+    flags = []
+    for i in range(5):
+        state, info = pf.update(jax.random.key(i), state, scenario, jnp.array([1.0, float(i)]),
+                                float(i))
+        flags.append(bool(info.log_overflow))
+    assert flags == [False, False, False, True, True]
+    xy, y, mask = state.log.ordered()
+    np.testing.assert_array_equal(y, [2.0, 3.0, 4.0])
+    assert bool(mask.all()) and int(state.log.count) == 5
+
+
+@pytest.mark.parametrize(
+    ("xy", "y", "match"),
+    [
+        ([np.nan, 1.0], 0.1, "xy"),
+        ([1.0, np.inf], 0.1, "xy"),
+        ([1.0, 2.0], np.nan, "y"),
+        ([1.0, 2.0, 3.0], 0.1, "xy"),
+        ([1.0, 2.0], [0.1, 0.2], "y"),
+        ("ab", 0.1, "xy"),
+    ],
+)
+def test_bad_measurements_raise(xy, y, match):
+    scenario = linear_scenario()
+    state = pf.init(jax.random.key(0), scenario, 16, 4)
+    with pytest.raises((ValueError, TypeError), match=match):
+        pf.update(jax.random.key(1), state, scenario, xy, y)
+
+
+@pytest.mark.parametrize(
+    ("sensor", "y"),
+    [(LogNormalSensor(sigma=0.5), -1.0), (LogNormalSensor(sigma=0.5), 0.0),
+     (PoissonSensor(dt=1.0), 1.5), (PoissonSensor(dt=1.0), -2.0)],
+)
+def test_sensor_specific_bad_measurements_raise(sensor, y):
+    scenario = Scenario(GaussianPlume(), sensor, PRIOR)
+    state = pf.init(jax.random.key(0), scenario, 16, 4)
+    with pytest.raises(ValueError, match="`y`"):
+        pf.update(jax.random.key(1), state, scenario, [50.0, 50.0], y)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [({"num_particles": 0}, "num_particles"), ({"num_particles": -3}, "num_particles"),
+     ({"num_particles": 2.5}, "num_particles"), ({"capacity": 0}, "capacity")],
+)
+def test_bad_init_raises(kwargs, match):
+    args = {"num_particles": 8, "capacity": 4} | kwargs
+    with pytest.raises((ValueError, TypeError), match=match):
+        pf.init(jax.random.key(0), linear_scenario(), **args)
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [({"resampling": "bogus"}, "method"), ({"move": "nuts"}, "move"),
+     ({"ess_threshold": 0.0}, "ess_threshold"), ({"num_mcmc_steps": -1}, "num_mcmc_steps")],
+)
+def test_bad_options_raise(options, match):
+    scenario = linear_scenario()
+    state = pf.init(jax.random.key(0), scenario, 8, 4)
+    with pytest.raises(ValueError, match=match):
+        pf.update(jax.random.key(1), state, scenario, [1.0, 1.0], 0.5, **options)
+
+
+def test_init_rejects_non_scenario():
+    with pytest.raises(TypeError, match="scenario"):
+        pf.init(jax.random.key(0), "not a scenario", 8, 4)
+
+
+def test_unconstrained_roundtrip():
+    p = PRIOR.sample(jax.random.key(0), 100)
+    z = pf.to_unconstrained(p, PRIOR)
+    back, _ = pf.from_unconstrained(z, PRIOR)
+    np.testing.assert_allclose(back.stack(), p.stack(), rtol=1e-4, atol=1e-3)
+
+
+def test_belief_from_filter_is_valid():
+    scenario, _, xy, y = simulated_release(8)
+    state = pf.init(jax.random.key(0), scenario, 128, 8)
+    state, _ = pf.run(jax.random.key(1), state, scenario, xy, y)
+    assert isinstance(state.belief, ParticleBelief)
+    np.testing.assert_allclose(state.belief.weights().sum(), 1.0, rtol=1e-5)
