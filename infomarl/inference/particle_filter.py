@@ -108,7 +108,11 @@ def to_unconstrained(params: SourceParams, prior: SourcePrior) -> Array:
 
 
 def from_unconstrained(z: ArrayLike, prior: SourcePrior) -> tuple[SourceParams, Array]:
-    """Inverse of :func:`to_unconstrained`, with ``log |d theta / d z|`` (shape ``z.shape[:-1]``)."""
+    """Inverse of :func:`to_unconstrained`.
+
+    Returns ``(params, log_jac)`` with ``log_jac = log |d theta / d z|`` of shape
+    ``z.shape[:-1]``.
+    """
     z = jnp.asarray(z)
     span = prior.hi - prior.lo
     pos = prior.lo + span * jax.nn.sigmoid(z[..., :2])
@@ -122,8 +126,9 @@ def _log_target(z: Array, scenario: Scenario, log: MeasurementLog, log_temper: A
     params, log_jac = from_unconstrained(z, scenario.prior)
     # The uniform box prior is constant inside; z-space never leaves the box.
     lp = scenario.prior.log_prob(params) + log_jac
-    terms = scenario.log_likelihood_terms(params, log.xy, log.y)
-    ll = jnp.sum(jnp.where(log_temper > 0, log_temper * terms, 0.0))
+    active = log_temper > 0
+    terms = scenario.log_likelihood_terms(params, log.xy, log.y, mask=active)
+    ll = jnp.sum(jnp.where(active, log_temper * terms, 0.0))
     out = lp + ll
     return jnp.where(jnp.isnan(out), -jnp.inf, out)
 
@@ -230,7 +235,8 @@ def build_kernel(
     """
     if not 0.0 < float(ess_threshold) <= 1.0:
         raise ValueError(f"`ess_threshold` must be in (0, 1], got {ess_threshold!r}")
-    if isinstance(num_mcmc_steps, bool) or not isinstance(num_mcmc_steps, int) or num_mcmc_steps < 0:
+    if (isinstance(num_mcmc_steps, bool) or not isinstance(num_mcmc_steps, int)
+            or num_mcmc_steps < 0):
         raise ValueError(f"`num_mcmc_steps` must be an integer >= 0, got {num_mcmc_steps!r}")
     if move not in MOVE_METHODS:
         raise ValueError(f"unknown `move` {move!r}; choose from {MOVE_METHODS}")

@@ -38,6 +38,9 @@ class AbstractSensor(eqx.Module):
 
     #: ``True`` for sensors whose outcomes are integers (counts, detections).
     discrete: ClassVar[bool] = False
+    #: A measurement value every sensor state can produce, substituted in masked-out slots
+    #: so their (discarded) likelihood terms and gradients stay finite.
+    fill_value: ClassVar[float] = 0.0
 
     @abc.abstractmethod
     def distribution(self, mean: ArrayLike) -> dist.Distribution:

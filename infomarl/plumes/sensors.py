@@ -9,11 +9,11 @@ from __future__ import annotations
 
 from typing import ClassVar
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import numpyro.distributions as dist
+from jax.scipy.special import gammaln, xlogy
 
 from infomarl._validation import check_finite, check_positive, is_concrete
 from infomarl.plumes.base import AbstractSensor
@@ -27,6 +27,32 @@ def _check_param(name: str, value, *, allow_zero: bool = False) -> None:
         check_positive(name, value, allow_zero=allow_zero)
 
 
+class _Poisson(dist.Poisson):
+    """numpyro's Poisson with an exact, gradient-safe log-pmf at zero rate.
+
+    ``log p(0 | 0) = 0`` and ``log p(k > 0 | 0) = -inf``; the gradient stays finite where
+    the rate is zero (numpyro's ``xlogy(k, rate)`` gives 0/0 there).
+    """
+
+    def log_prob(self, value):
+        rate = self.rate
+        positive = rate > 0
+        safe = jnp.where(positive, rate, 1.0)
+        lp = xlogy(value, safe) - safe - gammaln(value + 1.0)
+        at_zero = jnp.where(value == 0, -rate, -jnp.inf)
+        return jnp.where(positive, lp, at_zero)
+
+
+class _Bernoulli(dist.BernoulliProbs):
+    """numpyro's Bernoulli without probability clamping: impossible outcomes score ``-inf``."""
+
+    def log_prob(self, value):
+        p = self.probs
+        log_p = jnp.where(p > 0, jnp.log(jnp.where(p > 0, p, 1.0)), -jnp.inf)
+        log_q = jnp.where(p < 1, jnp.log1p(-jnp.where(p < 1, p, 0.0)), -jnp.inf)
+        return jnp.where(value == 1, log_p, log_q)
+
+
 class GaussianSensor(AbstractSensor):
     """Additive plus proportional Gaussian noise.
 
@@ -36,7 +62,8 @@ class GaussianSensor(AbstractSensor):
 
     Example:
         >>> import jax.numpy as jnp
-        >>> GaussianSensor(sigma=0.1).log_likelihood(jnp.array(1.0), jnp.array(1.0))  # doctest: +ELLIPSIS
+        >>> sensor = GaussianSensor(sigma=0.1)
+        >>> sensor.log_likelihood(jnp.array(1.0), jnp.array(1.0))  # doctest: +ELLIPSIS
         Array(1.38..., dtype=float32)
     """
 
@@ -75,6 +102,7 @@ class LogNormalSensor(AbstractSensor):
     sigma: float | Array
     floor: float | Array = 1e-6
     discrete: ClassVar[bool] = False
+    fill_value: ClassVar[float] = 1.0
 
     def __check_init__(self):
         _check_param("sigma", self.sigma)
@@ -114,7 +142,7 @@ class PoissonSensor(AbstractSensor):
         return (jnp.maximum(jnp.asarray(mean), 0.0) + self.background) * self.dt
 
     def distribution(self, mean: ArrayLike) -> dist.Distribution:
-        return dist.Poisson(self.rate(mean))
+        return _Poisson(self.rate(mean))
 
     def check_measurement(self, y: ArrayLike, name: str = "y") -> None:
         check_finite(name, y)
@@ -122,7 +150,8 @@ class PoissonSensor(AbstractSensor):
             return
         arr = np.asarray(y)
         if not bool(np.all(arr >= 0)):
-            raise ValueError(f"`{name}` must be non-negative counts for a PoissonSensor, got {arr!r}")
+            raise ValueError(
+                f"`{name}` must be non-negative counts for a PoissonSensor, got {arr!r}")
         if not bool(np.all(arr == np.round(arr))):
             raise ValueError(f"`{name}` must be integer counts for a PoissonSensor, got {arr!r}")
 
@@ -148,10 +177,11 @@ class ThresholdSensor(AbstractSensor):
         _check_param("softness", self.softness, allow_zero=True)
         for name in ("false_alarm", "miss"):
             value = getattr(self, name)
-            if is_concrete(value) and not (0.0 <= float(value) < 1.0):
+            if is_concrete(value) and not np.all((np.asarray(value) >= 0)
+                                                 & (np.asarray(value) < 1)):
                 raise ValueError(f"`{name}` must be a probability in [0, 1), got {value!r}")
-        if is_concrete(self.false_alarm, self.miss) and not (
-            float(self.false_alarm) + float(self.miss) < 1.0
+        if is_concrete(self.false_alarm, self.miss) and not np.all(
+            np.asarray(self.false_alarm) + np.asarray(self.miss) < 1.0
         ):
             raise ValueError("`false_alarm + miss` must be < 1 for an informative detector")
 
@@ -166,7 +196,7 @@ class ThresholdSensor(AbstractSensor):
         return self.false_alarm + (1.0 - self.false_alarm - self.miss) * s
 
     def distribution(self, mean: ArrayLike) -> dist.Distribution:
-        return dist.Bernoulli(probs=self.detection_probability(mean))
+        return _Bernoulli(probs=self.detection_probability(mean))
 
     def check_measurement(self, y: ArrayLike, name: str = "y") -> None:
         check_finite(name, y)

@@ -171,21 +171,30 @@ class Scenario(eqx.Module):
             params: one source (scalar fields); ``jax.vmap`` over particles.
             xy: measurement positions ``[..., 2]`` (m).
             y: measured values, shape ``xy.shape[:-1]``.
-            mask: optional boolean, shape ``xy.shape[:-1]``; ``False`` entries contribute 0.
+            mask: optional boolean, shape ``xy.shape[:-1]``; ``False`` entries contribute 0
+                (and are neither validated nor differentiated: padding may hold anything).
 
         Returns:
             A scalar (nats).
         """
-        ll = self.log_likelihood_terms(params, xy, y)
-        if mask is not None:
-            ll = jnp.where(mask, ll, 0.0)
-        return jnp.sum(ll)
+        return jnp.sum(self.log_likelihood_terms(params, xy, y, mask))
 
-    def log_likelihood_terms(self, params: SourceParams, xy: ArrayLike, y: ArrayLike) -> Array:
-        """Per-measurement ``log p(y_m | theta)`` of one source; shape ``xy.shape[:-1]``."""
+    def log_likelihood_terms(self, params: SourceParams, xy: ArrayLike, y: ArrayLike,
+                             mask: ArrayLike | None = None) -> Array:
+        """Per-measurement ``log p(y_m | theta)`` of one source; shape ``xy.shape[:-1]``.
+
+        Masked-out entries (``mask`` False) are 0.
+        """
+        if mask is not None:
+            mask = jnp.asarray(mask, bool)
+            y = jnp.where(mask, jnp.asarray(y), self.sensor.fill_value)
+            xy = jnp.where(mask[..., None], jnp.asarray(xy), 0.0)
         if is_concrete(xy, y):
             xy, y = self.check_inputs(xy, y)
-        return self.sensor.log_likelihood(y, self.plume.mean(params, xy))
+        ll = self.sensor.log_likelihood(y, self.plume.mean(params, xy))
+        if mask is not None:
+            ll = jnp.where(mask, ll, 0.0)
+        return ll
 
     def log_prior(self, params: SourceParams) -> Array:
         """Log prior density of ``params`` (any batch shape)."""
@@ -202,7 +211,10 @@ class Scenario(eqx.Module):
         return self.prior.sample(key, num_samples)
 
     def simulate(self, key: PRNGKey, params: SourceParams, xy: ArrayLike) -> Array:
-        """Noisy measurements at ``xy[..., 2]`` from the source ``params``; shape ``xy.shape[:-1]``."""
+        """Noisy measurements at ``xy[..., 2]`` (m) from the source ``params``.
+
+        Returns an array of shape ``xy.shape[:-1]``.
+        """
         if is_concrete(xy):
             xy, _ = self.check_inputs(xy)
         return self.sensor.sample(key, self.plume.mean(params, xy))

@@ -73,7 +73,8 @@ def test_linear_gaussian_matches_closed_form(move):
     assert abs(float(state.log_evidence) - log_z) < 0.3
 
 
-def simulated_release(num, key=jax.random.key(11)):
+def simulated_release(num, seed=11):
+    key = jax.random.key(seed)
     scenario = plume_scenario()
     truth = SourceParams(jnp.array(30.0), jnp.array(50.0), jnp.array(0.5))
     gx, gy = np.meshgrid(np.linspace(40, 95, 8), np.linspace(38, 62, num // 8))
@@ -88,7 +89,7 @@ def test_plume_posterior_agrees_with_nuts():
     state, _ = pf.run(jax.random.key(1), state, scenario, xy, y)
     nuts_belief, _ = nuts(jax.random.key(2), scenario, xy, y, num_samples=1000, num_warmup=500,
                           num_chains=2)
-    pm, ps = np.asarray(state.belief.mean()), np.asarray(state.belief.std())
+    pm = np.asarray(state.belief.mean())
     nm, ns = np.asarray(nuts_belief.mean()), np.asarray(nuts_belief.std())
     # Required: means agree within 0.25 posterior sd per coordinate. The Monte Carlo error of
     # the difference is ~sd * sqrt(1/ESS_pf + 1/ESS_nuts) ~ sd * sqrt(1/400 + 1/500) = 0.07 sd.
@@ -156,7 +157,7 @@ def test_same_key_is_bit_identical_and_jit_matches_eager():
         return state, infos
 
     (a, infos), (b, _) = go(jax.jit(kernel)), go(jax.jit(kernel))
-    assert all(bool(i.resampled) for i in infos)
+    assert bool(infos[0].resampled) and int(infos[0].num_stages) > 1
     for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
     eager, _ = go(kernel)
@@ -184,7 +185,8 @@ def test_update_equals_run_and_does_not_recompile():
 def test_vmap_over_a_team_of_filters():
     scenario, _, xy, y = simulated_release(8)
     a = 3
-    states = jax.vmap(lambda k: pf.init(k, scenario, 256, 8))(jax.random.split(jax.random.key(0), a))
+    keys = jax.random.split(jax.random.key(0), a)
+    states = jax.vmap(lambda k: pf.init(k, scenario, 256, 8))(keys)
     kernel = pf.build_kernel()
     keys = jax.random.split(jax.random.key(1), a)
     team, infos = jax.jit(jax.vmap(kernel, in_axes=(0, 0, None, None, None)))(

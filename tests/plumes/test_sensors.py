@@ -104,9 +104,6 @@ def test_log_likelihood_broadcasts():
     assert out.shape == (4, 3)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "sensors.py bug: PoissonSensor at zero rate (mean 0, background 0, y 0) has a NaN gradient "
-    "(xlogy(0, rate) differentiated at rate 0 gives 0/0); remove this marker once fixed"))
 def test_poisson_gradient_finite_at_zero_rate():
     grad = jax.grad(lambda m: PoissonSensor().log_likelihood(0.0, m))(0.0)
     assert np.isfinite(grad)

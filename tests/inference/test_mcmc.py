@@ -1,0 +1,80 @@
+"""NUTS on the scenario's numpyro model, and arviz interop for NUTS output and beliefs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from infomarl.inference import diagnostics
+from infomarl.inference.belief import ParticleBelief
+from infomarl.inference.mcmc import nuts
+from infomarl.plumes import GaussianSensor, Scenario, SourceParams, SourcePrior
+from tests.inference._models import LinearRatePlume
+
+PRIOR = SourcePrior(((0.0, 10.0), (0.0, 10.0)), log_rate_mean=0.0, log_rate_std=2.0)
+
+
+@pytest.fixture(scope="module")
+def linear_run():
+    scenario = Scenario(LinearRatePlume(), GaussianSensor(sigma=1.0), PRIOR)
+    c = jnp.linspace(0.5, 2.0, 12)
+    xy = jnp.stack([c, jnp.zeros_like(c)], -1)
+    y = scenario.simulate(jax.random.key(0), SourceParams(5.0, 5.0, 1.0), xy)
+    belief, idata = nuts(jax.random.key(1), scenario, xy, y, num_samples=1000, num_warmup=500,
+                         num_chains=2)
+    return scenario, xy, y, belief, idata
+
+
+def test_nuts_matches_conjugate_posterior(linear_run):
+    _, xy, y, belief, _ = linear_run
+    c = np.asarray(xy[:, 0])
+    precision = 1 / 4 + np.sum(c**2)
+    mean = np.sum(c * np.asarray(y)) / precision
+    sd = precision**-0.5
+    # 2000 NUTS draws on a 1-D Gaussian: ESS >= 1000 conservatively, s.e. = sd/31.6; 4 s.e.
+    assert abs(float(belief.mean()[2]) - mean) < 4 * sd / np.sqrt(1000)
+    assert abs(float(belief.std()[2]) / sd - 1) < 4 * np.sqrt(1 / (2 * 1000))
+    assert belief.num_particles == 2000
+
+
+def test_arviz_summaries_work_on_nuts_and_beliefs(linear_run):
+    _, _, _, belief, idata = linear_run
+    for data in (idata, belief):
+        table = diagnostics.summary(data)
+        assert {"x", "y", "log_rate"} <= set(table.index)
+        r = diagnostics.rhat(data)
+        e = diagnostics.ess(data)
+        assert set(r) == {"x", "y", "log_rate"} and set(e) == set(r)
+        assert all(np.isfinite(v) for v in e.values())
+    rhat = diagnostics.rhat(idata)
+    # Two chains on a well-identified 1-D Gaussian: split-R-hat within 1.01 (arviz guidance).
+    assert rhat["log_rate"] < 1.01
+
+
+def test_weighted_belief_converts_by_deterministic_resampling():
+    theta = jnp.array([[1.0, 2.0, 0.0], [3.0, 4.0, 1.0]])
+    belief = ParticleBelief(SourceParams.unstack(theta), jnp.log(jnp.array([0.25, 0.75])))
+    big = ParticleBelief(SourceParams.unstack(jnp.repeat(theta, 200, axis=0)),
+                         jnp.repeat(jnp.log(jnp.array([0.25, 0.75])), 200))
+    data = diagnostics.to_inference_data(big)
+    x = np.asarray(data["posterior"]["x"]).ravel()
+    # Offset-1/2 systematic resampling reproduces the weights to within one particle.
+    assert abs(np.mean(x == 1.0) - 0.25) <= 1 / 400
+    keyed = diagnostics.to_inference_data(big, key=jax.random.key(0))
+    assert np.asarray(keyed["posterior"]["x"]).size == 400
+    assert diagnostics.to_inference_data(belief) is not None
+    with pytest.raises(TypeError, match="data"):
+        diagnostics.to_inference_data(42)
+
+
+def test_nuts_bad_input():
+    scenario = Scenario(LinearRatePlume(), GaussianSensor(sigma=1.0), PRIOR)
+    xy = jnp.ones((3, 2))
+    with pytest.raises(ValueError, match="y"):
+        nuts(jax.random.key(0), scenario, xy, jnp.array([1.0, jnp.nan, 2.0]))
+    with pytest.raises(ValueError, match="y"):
+        nuts(jax.random.key(0), scenario, xy, jnp.ones(4))
+    with pytest.raises(ValueError, match="num_samples"):
+        nuts(jax.random.key(0), scenario, xy, jnp.ones(3), num_samples=0)
+    with pytest.raises(TypeError, match="scenario"):
+        nuts(jax.random.key(0), None, xy, jnp.ones(3))
