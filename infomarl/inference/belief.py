@@ -59,7 +59,8 @@ class ParticleBelief(eqx.Module):
         """``num_particles`` equally weighted draws from ``scenario.prior``."""
         num_particles = check_positive_int("num_particles", num_particles)
         particles = scenario.sample_prior(key, num_particles)
-        return cls(particles, jnp.full((num_particles,), -jnp.log(num_particles)))
+        return cls(particles, jnp.full((num_particles,), -np.log(num_particles),
+                                       dtype=particles.x.dtype))
 
     @classmethod
     def from_samples(cls, samples, log_weights: ArrayLike | None = None) -> ParticleBelief:
@@ -87,7 +88,7 @@ class ParticleBelief(eqx.Module):
         for name, v in zip(PARAM_NAMES, params, strict=True):
             check_finite(f"samples[{name!r}]", v)
         if log_weights is None:
-            log_weights = jnp.full((n,), -jnp.log(n))
+            log_weights = jnp.full((n,), -np.log(n), dtype=params.x.dtype)
         return cls(params, jnp.ravel(jnp.asarray(log_weights)))
 
     # -- summaries --------------------------------------------------------------------------
@@ -142,7 +143,7 @@ class ParticleBelief(eqx.Module):
             "num_samples", num_samples)
         idx = resampler(key, self.weights(), n)
         particles = jax.tree.map(lambda v: v[idx], self.particles)
-        return ParticleBelief(particles, jnp.full((n,), -jnp.log(n), self.log_weights.dtype))
+        return ParticleBelief(particles, jnp.full((n,), -np.log(n), self.log_weights.dtype))
 
 
 class MeasurementLog(NamedTuple):

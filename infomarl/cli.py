@@ -1,0 +1,72 @@
+"""The ``infomarl`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from infomarl import __version__
+
+__all__ = ["main", "build_parser"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``infomarl`` console script."""
+    parser = argparse.ArgumentParser(
+        prog="infomarl",
+        description="Information-driven multi-agent sensing and coordination in JAX.")
+    parser.add_argument("--version", action="version", version=f"infomarl {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    demo = sub.add_parser(
+        "demo", help="simulate a release, localize it with a particle filter, write a PNG",
+        description="One sensor sweeps the domain; a resample-move particle filter localizes "
+                    "the source. Prints the posterior and writes OUT/demo.png and demo.json.")
+    demo.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    demo.add_argument("--particles", type=int, default=4000, help="particles (default 4000)")
+    demo.add_argument("--steps", type=int, default=200, help="measurements (default 200)")
+    demo.add_argument("--source", type=float, nargs=3, default=(30.0, 55.0, 0.5),
+                      metavar=("X", "Y", "LOG_RATE"), help="true source (m, m, log g/s)")
+    demo.add_argument("--out", default="results", help="output folder (default results/)")
+    demo.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return parser
+
+
+def _positive(parser, name, value):
+    if value <= 0:
+        parser.error(f"{name} must be a positive integer, got {value}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``infomarl`` console script; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    if args.command == "demo":
+        _positive(parser, "--particles", args.particles)
+        _positive(parser, "--steps", args.steps)
+        x, y, _ = args.source
+        if not (0 < x < 100 and 0 < y < 100):
+            parser.error("--source X Y must lie inside the 100 m x 100 m domain")
+        from infomarl.experiments.demo import DemoConfig, run_demo
+
+        summary = run_demo(DemoConfig(seed=args.seed, num_particles=args.particles,
+                                      num_steps=args.steps, source=tuple(args.source),
+                                      out=args.out, progress=not args.no_progress))
+        t, m, s = summary["truth"], summary["posterior_mean"], summary["posterior_sd"]
+        print(f"{'':>10} {'truth':>9} {'mean':>9} {'sd':>9}")
+        for k in ("x", "y", "log_rate"):
+            print(f"{k:>10} {t[k]:9.3f} {m[k]:9.3f} {s[k]:9.3f}")
+        print(f"final error {summary['final_error_m']:.2f} m, "
+              f"information gained {summary['cumulative_information_gain_nats']:.2f} nats, "
+              f"{summary['seconds']:.1f} s")
+        print(f"wrote {summary['figure']}")
+        return 0
+    parser.error(f"unknown command {args.command!r}")
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Scripted runs behind the command line."""

@@ -1,0 +1,99 @@
+"""Matplotlib figures (a leaf module: nothing of infomarl imports it but the top layers)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless by default; a user's interactive backend is set before import
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+__all__ = ["plot_filter_run", "posterior_histogram2d"]
+
+
+def posterior_histogram2d(xy: np.ndarray, weights: np.ndarray, bounds: np.ndarray,
+                          bins: int = 80) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted 2-D histogram of particle positions, normalized to a maximum of 1.
+
+    Args:
+        xy: ``[N, 2]`` particle positions (m).
+        weights: ``[N]`` normalized weights.
+        bounds: ``[[x_lo, x_hi], [y_lo, y_hi]]`` (m).
+        bins: bins per axis.
+
+    Returns:
+        ``(density[bins, bins], x_edges, y_edges)`` with ``density`` indexed ``[y, x]``.
+    """
+    h, xe, ye = np.histogram2d(xy[:, 0], xy[:, 1], bins=bins, range=bounds, weights=weights)
+    h = h.T
+    return h / max(h.max(), 1e-300), xe, ye
+
+
+def plot_filter_run(path: str | Path, *, bounds, field, track, values, particles, weights,
+                    truth, history, title: str = "") -> Path:
+    """The demo figure: posterior map with the measurement track, and the filter's history.
+
+    Args:
+        path: PNG file to write.
+        bounds: ``[[x_lo, x_hi], [y_lo, y_hi]]`` (m).
+        field: ``(X, Y, C)`` grids of the true mean signal (for a light background).
+        track: ``[T, 2]`` measurement positions (m).
+        values: ``[T]`` measurements.
+        particles: ``[N, 3]`` final particles ``(x, y, log_rate)``.
+        weights: ``[N]`` their normalized weights.
+        truth: ``[3]`` the true source.
+        history: dict of ``[T]`` arrays: ``error`` (m), ``sd`` (m), ``information_gain``
+            (nats), ``ess``.
+        title: figure title.
+
+    Returns:
+        The path written.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    bounds = np.asarray(bounds)
+    fig, axes = plt.subplots(1, 3, figsize=(16, 5), constrained_layout=True)
+    ax = axes[0]
+    gx, gy, c = field
+    ax.contour(gx, gy, c, levels=np.quantile(c[c > 0], [0.5, 0.9, 0.99]) if np.any(c > 0)
+               else 3, colors="0.6", linewidths=0.7)
+    dens, xe, ye = posterior_histogram2d(particles[:, :2], weights, bounds)
+    mesh = ax.pcolormesh(xe, ye, np.ma.masked_less_equal(dens, 1e-3), cmap="Blues",
+                         shading="flat", vmin=0, vmax=1)
+    fig.colorbar(mesh, ax=ax, label="normalized posterior of the source location")
+    ax.plot(track[:, 0], track[:, 1], "-", color="0.75", lw=0.8, zorder=1)
+    sc = ax.scatter(track[:, 0], track[:, 1], c=values, s=9, cmap="YlOrRd", zorder=2,
+                    edgecolors="none")
+    fig.colorbar(sc, ax=ax, label="measurement")
+    mean = np.average(particles, axis=0, weights=weights)
+    ax.plot(*truth[:2], "kx", ms=11, mew=2.5, label="true source", zorder=4)
+    ax.plot(*mean[:2], "+", color="tab:red", ms=12, mew=2, label="posterior mean", zorder=4)
+    ax.set(xlim=bounds[0], ylim=bounds[1], xlabel="x (m)", ylabel="y (m)", aspect="equal",
+           title="posterior and measurement track")
+    ax.legend(loc="upper right", fontsize=8)
+
+    steps = np.arange(1, len(history["error"]) + 1)
+    ax = axes[1]
+    ax.semilogy(steps, np.maximum(history["error"], 1e-3), label="|posterior mean - truth| (m)")
+    ax.semilogy(steps, np.maximum(history["sd"], 1e-3), "--", label="posterior s.d. of position (m)")
+    ax.axhline(5.0, color="0.5", lw=0.8, ls=":", label="5 m")
+    ax.set(xlabel="measurement", ylabel="m", title="localization error")
+    ax.legend(fontsize=8)
+
+    ax = axes[2]
+    ax.plot(steps, np.cumsum(history["information_gain"]), color="tab:green",
+            label="cumulative information gain (nats)")
+    ax.set(xlabel="measurement", ylabel="nats", title="information gain and ESS")
+    ax2 = ax.twinx()
+    ax2.plot(steps, history["ess"], color="tab:purple", lw=0.8, alpha=0.7, label="ESS")
+    ax2.set_ylabel("effective sample size")
+    lines = ax.get_lines() + ax2.get_lines()
+    ax.legend(lines, [line.get_label() for line in lines], fontsize=8, loc="center right")
+    if title:
+        fig.suptitle(title)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
