@@ -78,7 +78,8 @@ def plot_filter_run(path: str | Path, *, bounds, field, track, values, particles
     steps = np.arange(1, len(history["error"]) + 1)
     ax = axes[1]
     ax.semilogy(steps, np.maximum(history["error"], 1e-3), label="|posterior mean - truth| (m)")
-    ax.semilogy(steps, np.maximum(history["sd"], 1e-3), "--", label="posterior s.d. of position (m)")
+    ax.semilogy(steps, np.maximum(history["sd"], 1e-3), "--",
+                label="posterior s.d. of position (m)")
     ax.axhline(5.0, color="0.5", lw=0.8, ls=":", label="5 m")
     ax.set(xlabel="measurement", ylabel="m", title="localization error")
     ax.legend(fontsize=8)

@@ -53,7 +53,8 @@ def default_scenario() -> Scenario:
     )
 
 
-def lawnmower(num_steps: int, bounds=((0.0, 100.0), (0.0, 100.0)), num_legs: int = 10) -> np.ndarray:
+def lawnmower(num_steps: int, bounds=((0.0, 100.0), (0.0, 100.0)),
+              num_legs: int = 10) -> np.ndarray:
     """A boustrophedon sweep of ``num_steps`` positions ``[T, 2]`` (m): legs along y.
 
     Legs are evenly spaced in x across the domain, alternating direction.

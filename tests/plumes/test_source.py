@@ -108,3 +108,17 @@ def test_scenario_bad_inputs():
 def test_stack_roundtrip():
     p = SourceParams(jnp.arange(3.0), jnp.arange(3.0) + 1, jnp.arange(3.0) + 2)
     np.testing.assert_array_equal(SourceParams.unstack(p.stack()).log_rate, p.log_rate)
+
+
+def test_masked_padding_neither_validated_nor_differentiated():
+    # A log-normal sensor cannot produce y = 0, the padding of an empty MeasurementLog slot.
+    scenario = Scenario(GaussianPlume(), LogNormalSensor(sigma=0.5, floor=1e-4), PRIOR)
+    xy = jnp.array([[60.0, 40.0], [0.0, 0.0]])
+    y = jnp.array([0.01, 0.0])
+    mask = jnp.array([True, False])
+    p = SourceParams(jnp.array(30.0), jnp.array(40.0), jnp.array(1.0))
+    ll = scenario.log_likelihood(p, xy, y, mask)
+    np.testing.assert_allclose(ll, scenario.log_likelihood(p, xy[:1], y[:1]), rtol=1e-6)
+    grad = jax.jit(jax.grad(
+        lambda t, y: scenario.log_likelihood(SourceParams.unstack(t), xy, y, mask)))(p.stack(), y)
+    assert np.all(np.isfinite(np.asarray(grad)))
