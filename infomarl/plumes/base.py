@@ -8,7 +8,10 @@ from typing import TYPE_CHECKING, ClassVar
 import equinox as eqx
 import numpyro.distributions as dist
 
+from infomarl._compat import restore_submodule_attributes
 from infomarl.types import Array, ArrayLike, PRNGKey
+
+restore_submodule_attributes("numpyro")  # in case arviz made numpyro a lazy module
 
 if TYPE_CHECKING:
     from infomarl.plumes.source import SourceParams

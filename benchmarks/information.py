@@ -1,0 +1,128 @@
+"""Expected-information-gain speed: Monte Carlo (Gaussian), exact (Poisson), nested MC, floor.
+
+Float32 on the CPU, after compilation. Prints one JSON line.
+
+* ``eig_gaussian_*``: ``expected_information_gain`` for K = 64 candidates on an 8 x 8 grid,
+  N = 4096 prior particles of ``default_scenario()``, M = 64 simulated outcomes per candidate.
+* ``eig_poisson_*``: the same with a ``PoissonSensor`` (exact sum over counts ``0..C``).
+* ``floor_*``: the K x M x N Gaussian log-likelihoods as one bare jitted computation (given
+  the particle means and outcomes, reduced over particles so nothing K x M x N is written):
+  ``generic`` calls ``sensor.log_likelihood``; ``hoisted`` precomputes the per-particle noise
+  terms, as the EIG kernel does. The ratio is against the faster of the two.
+* ``nmc_*``: ``nmc_eig`` on the linear-Gaussian model ``y = D theta + eps`` (3 x 2 design,
+  prior sds [1, 1.5], unit noise), with ``num_outer`` chosen from a pilot run for a 1 %
+  relative standard error.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+import numpyro.distributions as dist
+
+from benchmarks._common import emit, timeit
+from infomarl.experiments.demo import default_scenario
+from infomarl.inference import information as info
+from infomarl.inference.belief import ParticleBelief
+from infomarl.plumes import PoissonSensor, Scenario
+
+K, N, M = 64, 4096, 64
+PRIOR_SDS = (1.0, 1.5)
+DESIGN = ((1.0, 0.0), (0.0, 1.0), (1.0, 1.0))
+
+
+def linear_gaussian_model(design, y=None):
+    """``theta ~ N(0, diag(PRIOR_SDS)^2)``, ``y ~ N(design @ theta, I)``."""
+    theta = numpyro.sample("theta", dist.Normal(0.0, jnp.asarray(PRIOR_SDS)).to_event(1))
+    numpyro.sample("obs", dist.Normal(design @ theta, 1.0).to_event(1), obs=y)
+
+
+def main() -> None:
+    scenario = default_scenario()
+    key = jax.random.key(0)
+    key_belief, key_eig, key_nmc = jax.random.split(key, 3)
+    belief = ParticleBelief.from_prior(key_belief, scenario, N)
+    grid = np.linspace(5.0, 95.0, 8)
+    candidates = jnp.asarray(np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2), jnp.float32)
+    figures = {"K": K, "N": N, "M": M}
+
+    # Gaussian sensor: Monte Carlo over outcomes.
+    eig = jax.jit(lambda k, b, c: info.expected_information_gain(k, b, scenario, c, M))
+    t_eig = timeit(eig, key_eig, belief, candidates, repeat=20)
+    figures["eig_gaussian_ms"] = 1e3 * t_eig["median_s"]
+    figures["eig_gaussian_target_ms"] = 50.0
+
+    # The floor: K x M x N log-likelihoods, given the means and outcomes.
+    sensor = scenario.sensor
+    means = jax.vmap(lambda p: scenario.mean(p, candidates))(belief.particles).T  # [K, N]
+    y = sensor.sample(key_eig, means[:, :M])  # [K, M]
+
+    @jax.jit
+    def floor_generic(y, means):
+        return jnp.sum(sensor.log_likelihood(y[:, :, None], means[:, None, :]), -1)
+
+    @jax.jit
+    def floor_hoisted(y, means):
+        std = sensor.std(means)
+        inv, const = 1.0 / std, -jnp.log(std) - 0.5 * math.log(2 * math.pi)
+        z = (y[:, :, None] - means[:, None, :]) * inv[:, None, :]
+        return jnp.sum(const[:, None, :] - 0.5 * z * z, -1)
+
+    t_generic = timeit(floor_generic, y, means, repeat=20)["median_s"]
+    t_hoisted = timeit(floor_hoisted, y, means, repeat=20)["median_s"]
+    floor = min(t_generic, t_hoisted)
+    figures.update({
+        "floor_generic_ms": 1e3 * t_generic,
+        "floor_hoisted_ms": 1e3 * t_hoisted,
+        "eig_over_floor": t_eig["median_s"] / floor,
+        "eig_over_floor_target": 1.3,
+    })
+
+    # Poisson sensor: exact sum over counts (C chosen from the 1e-6 tail bound).
+    poisson = Scenario(scenario.plume, PoissonSensor(dt=100.0), scenario.prior)
+    res = info.expected_information_gain(key_eig, belief, poisson, candidates)
+    rate = float(info._max_rate(belief, poisson, candidates[:, None]))
+    num_counts = info._poisson_max_count(rate, info.POISSON_TAIL_EPS) + 1
+    num_counts = -(-num_counts // 8) * 8
+    eig_p = jax.jit(lambda b, c: info.expected_information_gain(
+        key_eig, b, poisson, c, max_count=num_counts - 1))
+    t_p = timeit(eig_p, belief, candidates, repeat=10)
+    t_p_auto = timeit(lambda b, c: info.expected_information_gain(key_eig, b, poisson, c),
+                      belief, candidates, repeat=10)
+    figures.update({
+        "eig_poisson_dt": 100.0,
+        "eig_poisson_max_rate": rate,
+        "eig_poisson_counts": num_counts,
+        "eig_poisson_ms": 1e3 * t_p["median_s"],
+        "eig_poisson_auto_count_ms": 1e3 * t_p_auto["median_s"],
+        "eig_poisson_max_tail_mass": float(jnp.max(res.tail_mass)),
+    })
+
+    # Nested Monte Carlo on the linear-Gaussian model, sized for 1 % relative s.e.
+    design = jnp.asarray(DESIGN)
+    exact = float(info.linear_gaussian_eig(jnp.diag(jnp.asarray(PRIOR_SDS) ** 2), design, 1.0))
+    pilot_outer, num_inner = 1000, 1000
+    pilot = info.nmc_eig(key_nmc, linear_gaussian_model, design, pilot_outer, num_inner)
+    term_sd = float(pilot.stderr) * math.sqrt(pilot_outer)
+    num_outer = int(math.ceil((term_sd / (0.01 * exact)) ** 2 / 100.0)) * 100
+    nmc = lambda k: info.nmc_eig(k, linear_gaussian_model, design, num_outer, num_inner)
+    t_nmc = timeit(nmc, key_nmc, repeat=3, warmup=1)
+    res = nmc(key_nmc)
+    figures.update({
+        "nmc_exact_eig": exact,
+        "nmc_eig": float(res.eig),
+        "nmc_rel_stderr": float(res.stderr) / exact,
+        "nmc_num_outer": num_outer,
+        "nmc_num_inner": num_inner,
+        "nmc_ms": 1e3 * t_nmc["median_s"],
+    })
+    figures["dtype"] = str(np.dtype(jnp.result_type(float)))
+    emit("information", figures)
+
+
+if __name__ == "__main__":
+    main()
