@@ -505,21 +505,27 @@ def information_gain(posterior, prior, method: str = "auto", *, k: int = 3) -> A
 # The EIG estimators evaluate K x M x N likelihoods. Per sensor, the factors that depend only
 # on the mean (log of the noise scale, log rate, ...) are computed once per particle and
 # candidate, and those that depend only on the outcome (log-factorial, ...) once per outcome,
-# so the inner loop is a few multiply-adds. Any other sensor uses its own ``log_likelihood``.
+# so the inner loop is a few multiply-adds. The inner loops are also free of ``where``
+# selects, which stop XLA's CPU backend from vectorising them (4x slower): log-probabilities
+# of impossible outcomes are the finite ``_IMPOSSIBLE`` (``exp`` of it is exactly 0) instead of
+# ``-inf``, so ``0 * log p`` stays 0. Any other sensor uses its own ``log_likelihood``.
+_IMPOSSIBLE = -1e30
+
+
+def _safe_log(p: Array) -> Array:
+    return jnp.maximum(jnp.log(jnp.maximum(p, 0.0)), _IMPOSSIBLE)
+
+
 def _mean_features(sensor, mean: Array) -> tuple[Array, ...]:
     if isinstance(sensor, GaussianSensor):
         std = sensor.std(mean)
         return mean, 1.0 / std, -jnp.log(std) - 0.5 * _LOG_2PI
     if isinstance(sensor, PoissonSensor):
         rate = sensor.rate(mean)
-        positive = rate > 0
-        log_rate = jnp.where(positive, jnp.log(jnp.where(positive, rate, 1.0)), -jnp.inf)
-        return log_rate, rate
+        return _safe_log(rate), rate
     if isinstance(sensor, ThresholdSensor):
         p = sensor.detection_probability(mean)
-        log_p = jnp.where(p > 0, jnp.log(jnp.where(p > 0, p, 1.0)), -jnp.inf)
-        log_q = jnp.where(p < 1, jnp.log1p(-jnp.where(p < 1, p, 0.0)), -jnp.inf)
-        return log_p, log_q
+        return _safe_log(p), _safe_log(1.0 - p)
     if isinstance(sensor, LogNormalSensor):
         return (jnp.log(jnp.maximum(mean, 0.0) + sensor.floor),)
     return (mean,)
@@ -529,13 +535,16 @@ def _outcome_features(sensor, y: Array) -> tuple[Array, ...]:
     if isinstance(sensor, PoissonSensor):
         return y, gammaln(y + 1.0)
     if isinstance(sensor, LogNormalSensor):
-        log_y = jnp.log(y)
-        return (log_y,)
+        return (jnp.log(y),)
     return (y,)
 
 
 def _loglik(sensor, yf: tuple[Array, ...], mf: tuple[Array, ...]) -> Array:
-    """Elementwise ``log p(y | mean)`` from broadcastable feature tuples."""
+    """Elementwise ``log p(y | mean)`` from broadcastable feature tuples.
+
+    Equals ``sensor.log_likelihood(y, mean)``, except that impossible outcomes of the Poisson
+    and threshold sensors score ``<= _IMPOSSIBLE`` rather than ``-inf``.
+    """
     if isinstance(sensor, GaussianSensor):
         mean, inv_std, const = mf
         z = (yf[0] - mean) * inv_std
@@ -543,9 +552,10 @@ def _loglik(sensor, yf: tuple[Array, ...], mf: tuple[Array, ...]) -> Array:
     if isinstance(sensor, PoissonSensor):
         y, log_fact = yf
         log_rate, rate = mf
-        return jnp.where(y == 0, -rate, y * log_rate - rate - log_fact)
+        return y * log_rate - rate - log_fact  # y = 0 gives -rate exactly
     if isinstance(sensor, ThresholdSensor):
-        return jnp.where(yf[0] == 1, mf[0], mf[1])
+        y = yf[0]
+        return y * mf[0] + (1.0 - y) * mf[1]
     if isinstance(sensor, LogNormalSensor):
         (log_y,), (loc,) = yf, mf
         z = (log_y - loc) / sensor.sigma
@@ -570,6 +580,19 @@ def _means(belief: ParticleBelief, scenario: Scenario, sets: Array) -> Array:
     return jnp.moveaxis(per_particle, 0, -1)
 
 
+def _draw_indices(key: PRNGKey, log_w: Array, num: int) -> Array:
+    """``num`` i.i.d. particle indices with probabilities ``exp(log_w)`` (inverse CDF).
+
+    ``O(N + num log N)``, where ``jax.random.categorical``'s Gumbel trick draws ``num x N``
+    random numbers.
+    """
+    w = jnp.exp(log_w)
+    cdf = jnp.cumsum(w)
+    u = jax.random.uniform(key, (num,), cdf.dtype) * cdf[-1]
+    last = w.shape[0] - 1 - jnp.argmax(w[::-1] > 0)  # never return a trailing zero weight
+    return jnp.minimum(jnp.searchsorted(cdf, u, side="right"), last)
+
+
 @partial(jax.jit, static_argnames=("num_outcomes",))
 def _eig_mc(key: PRNGKey, belief: ParticleBelief, scenario: Scenario, sets: Array,
             num_outcomes: int) -> EIGResult:
@@ -578,7 +601,7 @@ def _eig_mc(key: PRNGKey, belief: ParticleBelief, scenario: Scenario, sets: Arra
     lw = _normalize(belief.log_weights)
     means = _means(belief, scenario, sets)  # [S, J, N]
     key_idx, key_y = jax.random.split(key)
-    idx = jax.random.categorical(key_idx, lw, shape=(num_outcomes,))  # [M], i_m ~ w
+    idx = _draw_indices(key_idx, lw, num_outcomes)  # [M], i_m ~ w
     means_gen = means[..., idx]  # [S, J, M]
     # The same key for every set: common random numbers across candidates.
     y = jax.vmap(lambda mu: sensor.sample(key_y, mu))(means_gen)  # [S, J, M]
@@ -621,16 +644,17 @@ def _eig_exact(belief: ParticleBelief, scenario: Scenario, sets: Array,
     yf = tuple(f.T[:, None, :, None] for f in _outcome_features(sensor, grid))  # [J, 1, G, 1]
     mf = tuple(jnp.moveaxis(f, 1, 0)[..., None, :] for f in _mean_features(sensor, means))
 
-    def log_joint():  # log w_n + log p(y_g | theta_n), [S, G, N]; <= 0 for a pmf
-        return _joint_loglik(sensor, yf, mf, num_meas) + lw
+    lw_safe = jnp.maximum(lw, _IMPOSSIBLE)  # zero weights stay exactly 0 after exp, no NaN
+
+    def loglik():  # log p(y_g | theta_n), [S, G, N]; <= 0 for a pmf
+        return _joint_loglik(sensor, yf, mf, num_meas)
 
     # A pmf is <= 1 and the weights are normalized, so 0 is a safe stabiliser; outcomes whose
     # mixture probability underflows (< 1e-38 in float32) contribute nothing.
-    marginal = jnp.sum(jnp.exp(log_joint()), -1)  # [S, G]
-    log_marginal = jnp.log(marginal)
-    lj = log_joint()
-    pj = jnp.exp(lj)
-    terms = jnp.where(pj > 0, pj * (lj - lw - log_marginal[..., None]), 0.0)
+    marginal = jnp.sum(jnp.exp(loglik() + lw_safe), -1)  # p(y_g) [S, G]
+    log_marginal = jnp.where(marginal > 0, jnp.log(jnp.where(marginal > 0, marginal, 1.0)), 0.0)
+    ll = loglik()
+    terms = jnp.exp(ll + lw_safe) * (ll - log_marginal[..., None])  # w p (log p - log p(y))
     eig = jnp.maximum(jnp.sum(terms, (-2, -1)), 0.0)  # >= 0 up to rounding (log-sum inequality)
     tail = jnp.clip(1.0 - jnp.sum(marginal, -1), 0.0, 1.0)
     return EIGResult(eig, jnp.zeros_like(eig), tail)

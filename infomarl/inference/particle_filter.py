@@ -278,24 +278,32 @@ def build_kernel(
         return moved, acc, log_step_scale
 
     def kernel(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike,
-               y: ArrayLike) -> tuple[FilterState, UpdateInfo]:
+               y: ArrayLike, valid: ArrayLike | None = None) -> tuple[FilterState, UpdateInfo]:
         belief = state.belief
         dtype = belief.log_weights.dtype
         n = belief.num_particles
-        xy = jnp.asarray(xy, dtype)
-        y = jnp.asarray(y, dtype)
+        # One measurement (xy[2], y[]) or a batch taken together (xy[B, 2], y[B], valid[B]).
+        xy = jnp.asarray(xy, dtype).reshape(-1, 2)
+        y = jnp.asarray(y, dtype).reshape(-1)
+        batch = y.shape[0]
+        valid = (jnp.ones((batch,), bool) if valid is None
+                 else jnp.broadcast_to(jnp.asarray(valid, bool), (batch,)))
         threshold = ess_threshold * n
 
         def new_ll(params):
-            ll = jax.vmap(lambda p: scenario.log_likelihood(p, xy, y))(params)
+            ll = jax.vmap(lambda p: scenario.log_likelihood(p, xy, y, mask=valid))(params)
             return jnp.where(jnp.isnan(ll), -jnp.inf, ll)
 
         log_w0 = belief.normalized_log_weights()
         ll0 = new_ll(belief.particles)
         outlier = ~jnp.isfinite(logsumexp(log_w0 + ll0))
-        log_overflow = state.log.is_full & ~outlier
-        slot = state.log.count % state.log.capacity
-        log = state.log.append(xy, y, valid=~outlier)
+        accepted = valid & ~outlier
+        num_new = jnp.sum(accepted.astype(jnp.int32))
+        log_overflow = (state.log.count + num_new > state.log.capacity) & (num_new > 0)
+        log, slots = state.log, []
+        for b in range(batch):
+            slots.append(log.count % log.capacity)
+            log = log.append(xy[b], y[b], valid=accepted[b])
         base_temper = log.mask.astype(dtype)
 
         def tempered(lw, ll, delta):
@@ -342,7 +350,9 @@ def build_kernel(
             done = (delta >= remaining) | last
             lam = jnp.where(done, 1.0, c.lam + delta)
             do_move = _ess_of(log_w) < threshold * (1.0 + 1e-4)
-            temper = base_temper.at[slot].set(lam)
+            temper = base_temper
+            for b, slot in enumerate(slots):
+                temper = temper.at[slot].set(jnp.where(accepted[b], lam, temper[slot]))
 
             def moved(_):
                 params, acc, lss = resample_move(key_move, c.params, log_w, log, temper, scenario,
@@ -378,13 +388,18 @@ def build_kernel(
 
 
 @partial(jax.jit, static_argnames=("options",))
-def _jitted_update(key, state, scenario, xy, y, options):
-    return build_kernel(**dict(options))(key, state, scenario, xy, y)
+def _jitted_update(key, state, scenario, xy, y, valid, options):
+    return build_kernel(**dict(options))(key, state, scenario, xy, y, valid)
 
 
 def update(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike, y: ArrayLike,
-           **options) -> tuple[FilterState, UpdateInfo]:
+           valid: ArrayLike | None = None, **options) -> tuple[FilterState, UpdateInfo]:
     """Assimilate one measurement ``y`` taken at ``xy[2]`` (m): one jitted call.
+
+    A batch of measurements taken together (several agents sensing at once) is assimilated
+    jointly with ``xy[B, 2]``, ``y[B]`` and an optional boolean ``valid[B]`` (``False``
+    entries are ignored: a message that did not arrive). If every particle gives the
+    (joint) measurement zero likelihood the whole batch is rejected as an outlier.
 
     Reweights by the likelihood; if the ESS falls below the threshold, resamples and moves
     the particles with MCMC targeting the posterior given the whole log.
@@ -393,8 +408,9 @@ def update(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike, 
         key: PRNG key.
         state: the ``FilterState``.
         scenario: the ``Scenario`` the particles live in.
-        xy: position ``[2]`` (m).
-        y: the measured value (scalar; sensor units).
+        xy: position ``[2]`` (m), or ``[B, 2]``.
+        y: the measured value (scalar; sensor units), or ``[B]``.
+        valid: optional ``[B]`` mask of the batch entries to assimilate.
         **options: keyword arguments of :func:`build_kernel` (``ess_threshold``,
             ``num_mcmc_steps``, ``move``, ``resampling``, ...).
 
@@ -407,10 +423,13 @@ def update(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike, 
     """
     if is_concrete(xy, y):
         xy, y = scenario.check_inputs(xy, y)
-        if jnp.shape(xy) != (2,):
-            raise ValueError(f"`xy` must be one position of shape (2,), got {jnp.shape(xy)}")
+        if jnp.ndim(xy) not in (1, 2):
+            raise ValueError(f"`xy` must have shape (2,) or (B, 2), got {jnp.shape(xy)}")
+    if valid is not None and jnp.shape(valid) != jnp.shape(y):
+        raise ValueError(f"`valid` must have the shape of `y` {jnp.shape(y)}, got "
+                         f"{jnp.shape(valid)}")
     build_kernel(**options)  # validates the options eagerly
-    return _jitted_update(key, state, scenario, xy, y, tuple(sorted(options.items())))
+    return _jitted_update(key, state, scenario, xy, y, valid, tuple(sorted(options.items())))
 
 
 @partial(jax.jit, static_argnames=("options",))

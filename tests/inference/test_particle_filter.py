@@ -299,3 +299,23 @@ def test_belief_from_filter_is_valid():
     state, _ = pf.run(jax.random.key(1), state, scenario, xy, y)
     assert isinstance(state.belief, ParticleBelief)
     np.testing.assert_allclose(state.belief.weights().sum(), 1.0, rtol=1e-5)
+
+
+def test_batch_of_measurements_with_valid_mask():
+    scenario, _, xy, y = simulated_release(8)
+    state = pf.init(jax.random.key(0), scenario, 300, capacity=8)
+    valid = jnp.array([True, False, True, True])
+    # No resampling (threshold ~0): the joint reweighting is exact and comparable.
+    opts = {"ess_threshold": 1e-9}
+    batched, info = pf.update(jax.random.key(1), state, scenario, xy[:4], y[:4], valid, **opts)
+    kept = jnp.array([0, 2, 3])
+    direct, _ = pf.update(jax.random.key(1), state, scenario, xy[kept], y[kept], **opts)
+    np.testing.assert_allclose(batched.belief.log_weights, direct.belief.log_weights, rtol=1e-5,
+                               atol=1e-5)
+    assert int(batched.log.count) == 3
+    np.testing.assert_allclose(batched.log_evidence, direct.log_evidence, rtol=1e-5)
+    none, info = pf.update(jax.random.key(1), state, scenario, xy[:2], y[:2],
+                           jnp.array([False, False]))
+    assert int(none.log.count) == 0 and float(info.log_evidence_increment) == 0.0
+    with pytest.raises(ValueError, match="valid"):
+        pf.update(jax.random.key(1), state, scenario, xy[:2], y[:2], jnp.array([True]))
