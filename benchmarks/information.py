@@ -5,13 +5,14 @@ Float32 on the CPU, after compilation. Prints one JSON line.
 * ``eig_gaussian_*``: ``expected_information_gain`` for K = 64 candidates on an 8 x 8 grid,
   N = 4096 prior particles of ``default_scenario()``, M = 64 simulated outcomes per candidate.
 * ``eig_poisson_*``: the same with a ``PoissonSensor`` (exact sum over counts ``0..C``).
-* ``floor_*``: the K x M x N Gaussian log-likelihoods as one bare jitted computation (given
-  the particle means and outcomes, reduced over particles so nothing K x M x N is written):
-  ``generic`` calls ``sensor.log_likelihood``; ``hoisted`` precomputes the per-particle noise
-  terms, as the EIG kernel does. The ratio is against the faster of the two.
+* ``floor_*``: the bare work of that estimate as one jitted computation: the K x N particle
+  means and the K x M x N likelihoods ``p(y_km | theta_n)``, summed over particles (nothing
+  K x M x N is stored). ``hoisted`` precomputes the per-(candidate, particle) noise terms,
+  as the EIG kernel does (the ratio is against it); ``generic`` calls
+  ``sensor.log_likelihood``; ``loglik_only`` sums log-likelihoods, without the ``exp``.
 * ``nmc_*``: ``nmc_eig`` on the linear-Gaussian model ``y = D theta + eps`` (3 x 2 design,
-  prior sds [1, 1.5], unit noise), with ``num_outer`` chosen from a pilot run for a 1 %
-  relative standard error.
+  prior sds [1, 1.5], unit noise) at a 1 % relative standard error: ``num_inner`` puts the
+  ``O(1/M)`` bias at a quarter of it, ``num_outer`` comes from a pilot run.
 """
 
 from __future__ import annotations
@@ -41,6 +42,18 @@ def linear_gaussian_model(design, y=None):
     numpyro.sample("obs", dist.Normal(design @ theta, 1.0).to_event(1), obs=y)
 
 
+def _nmc_bias_coefficient(design: np.ndarray) -> float:
+    """``c`` in NMC's bias ``c / M`` for ``y = D theta + N(0, I)``, ``theta ~ N(0, S)``:
+    ``(E_y[E_theta p(y|theta)^2 / p(y)^2] - 1) / 2``, in closed form."""
+    k = len(design)
+    prior = np.diag(np.asarray(PRIOR_SDS) ** 2)
+    s = np.eye(k) + design @ prior @ design.T
+    a = np.eye(k) / 2 + design @ prior @ design.T
+    c = np.linalg.inv(a) - np.linalg.inv(s)
+    ratio = 2 ** (-k / 2) * np.sqrt(np.linalg.det(s) / np.linalg.det(a) / np.linalg.det(c))
+    return float(ratio - 1.0) / 2.0
+
+
 def main() -> None:
     scenario = default_scenario()
     key = jax.random.key(0)
@@ -56,31 +69,42 @@ def main() -> None:
     figures["eig_gaussian_ms"] = 1e3 * t_eig["median_s"]
     figures["eig_gaussian_target_ms"] = 50.0
 
-    # The floor: K x M x N log-likelihoods, given the means and outcomes.
+    # The floor: the particle means (K x N plume evaluations) and the K x M x N likelihoods
+    # p(y_km | theta_n), summed over particles as the mixture marginal needs (nothing K x M x N
+    # is stored). "hoisted" precomputes the per-(candidate, particle) noise terms as the EIG
+    # kernel does; "generic" calls sensor.log_likelihood; "loglik_only" drops the exp.
     sensor = scenario.sensor
-    means = jax.vmap(lambda p: scenario.mean(p, candidates))(belief.particles).T  # [K, N]
-    y = sensor.sample(key_eig, means[:, :M])  # [K, M]
+    means0 = jax.vmap(lambda p: scenario.mean(p, candidates))(belief.particles).T  # [K, N]
+    y = sensor.sample(key_eig, means0[:, :M])  # [K, M] outcomes
 
-    @jax.jit
-    def floor_generic(y, means):
-        return jnp.sum(sensor.log_likelihood(y[:, :, None], means[:, None, :]), -1)
-
-    @jax.jit
-    def floor_hoisted(y, means):
+    def features(particles):
+        means = jax.vmap(lambda p: scenario.mean(p, candidates))(particles).T
         std = sensor.std(means)
-        inv, const = 1.0 / std, -jnp.log(std) - 0.5 * math.log(2 * math.pi)
+        return means, 1.0 / std, -jnp.log(std) - 0.5 * math.log(2 * math.pi)
+
+    @jax.jit
+    def floor_hoisted(particles, y):
+        means, inv, const = features(particles)
+        z = (y[:, :, None] - means[:, None, :]) * inv[:, None, :]
+        return jnp.sum(jnp.exp(const[:, None, :] - 0.5 * z * z), -1)
+
+    @jax.jit
+    def floor_loglik_only(particles, y):
+        means, inv, const = features(particles)
         z = (y[:, :, None] - means[:, None, :]) * inv[:, None, :]
         return jnp.sum(const[:, None, :] - 0.5 * z * z, -1)
 
-    t_generic = timeit(floor_generic, y, means, repeat=20)["median_s"]
-    t_hoisted = timeit(floor_hoisted, y, means, repeat=20)["median_s"]
-    floor = min(t_generic, t_hoisted)
-    figures.update({
-        "floor_generic_ms": 1e3 * t_generic,
-        "floor_hoisted_ms": 1e3 * t_hoisted,
-        "eig_over_floor": t_eig["median_s"] / floor,
-        "eig_over_floor_target": 1.3,
-    })
+    @jax.jit
+    def floor_generic(particles, y):
+        means = jax.vmap(lambda p: scenario.mean(p, candidates))(particles).T
+        return jnp.sum(jnp.exp(sensor.log_likelihood(y[:, :, None], means[:, None, :])), -1)
+
+    t_floor = {name: timeit(fn, belief.particles, y, repeat=20)["median_s"]
+               for name, fn in (("hoisted", floor_hoisted), ("loglik_only", floor_loglik_only),
+                                ("generic", floor_generic))}
+    figures.update({f"floor_{name}_ms": 1e3 * t for name, t in t_floor.items()})
+    figures["eig_over_floor"] = t_eig["median_s"] / t_floor["hoisted"]
+    figures["eig_over_floor_target"] = 1.3
 
     # Poisson sensor: exact sum over counts (C chosen from the 1e-6 tail bound).
     poisson = Scenario(scenario.plume, PoissonSensor(dt=100.0), scenario.prior)
@@ -102,13 +126,17 @@ def main() -> None:
         "eig_poisson_max_tail_mass": float(jnp.max(res.tail_mass)),
     })
 
-    # Nested Monte Carlo on the linear-Gaussian model, sized for 1 % relative s.e.
+    # Nested Monte Carlo on the linear-Gaussian model, sized for 1 % relative s.e.: num_inner
+    # puts the O(1/M) bias (closed form below) at a quarter of that s.e., num_outer comes
+    # from a pilot's per-term standard deviation.
     design = jnp.asarray(DESIGN)
     exact = float(info.linear_gaussian_eig(jnp.diag(jnp.asarray(PRIOR_SDS) ** 2), design, 1.0))
-    pilot_outer, num_inner = 1000, 1000
+    target_se = 0.01 * exact
+    num_inner = int(math.ceil(_nmc_bias_coefficient(np.asarray(DESIGN)) / (0.25 * target_se)))
+    pilot_outer = 1000
     pilot = info.nmc_eig(key_nmc, linear_gaussian_model, design, pilot_outer, num_inner)
     term_sd = float(pilot.stderr) * math.sqrt(pilot_outer)
-    num_outer = int(math.ceil((term_sd / (0.01 * exact)) ** 2 / 100.0)) * 100
+    num_outer = int(math.ceil((term_sd / target_se) ** 2 / 100.0)) * 100
     nmc = lambda k: info.nmc_eig(k, linear_gaussian_model, design, num_outer, num_inner)
     t_nmc = timeit(nmc, key_nmc, repeat=3, warmup=1)
     res = nmc(key_nmc)
@@ -116,6 +144,7 @@ def main() -> None:
         "nmc_exact_eig": exact,
         "nmc_eig": float(res.eig),
         "nmc_rel_stderr": float(res.stderr) / exact,
+        "nmc_bias_estimate": _nmc_bias_coefficient(np.asarray(DESIGN)) / num_inner,
         "nmc_num_outer": num_outer,
         "nmc_num_inner": num_inner,
         "nmc_ms": 1e3 * t_nmc["median_s"],

@@ -29,6 +29,20 @@ def build_parser() -> argparse.ArgumentParser:
                       metavar=("X", "Y", "LOG_RATE"), help="true source (m, m, log g/s)")
     demo.add_argument("--out", default="results", help="output folder (default results/)")
     demo.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    loc = sub.add_parser(
+        "localize", help="a team of agents localizes a release under several motion policies",
+        description="Runs the information, cost-only and random motion policies on the same "
+                    "release; writes OUT/localize.png (four panels) and OUT/summary.json.")
+    loc.add_argument("--agents", type=int, default=5, help="agents (default 5)")
+    loc.add_argument("--steps", type=int, default=300, help="steps (default 300)")
+    loc.add_argument("--policy", default="all", help="info, cost, random or all (default)")
+    loc.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    loc.add_argument("--particles", type=int, default=1024,
+                     help="particles per agent (default 1024)")
+    loc.add_argument("--communication", default="full", help="full (default), range or none")
+    loc.add_argument("--out", default="results", help="output folder (default results/)")
+    loc.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
 
 
@@ -62,6 +76,37 @@ def main(argv: list[str] | None = None) -> int:
         print(f"final error {summary['final_error_m']:.2f} m, "
               f"information gained {summary['cumulative_information_gain_nats']:.2f} nats, "
               f"{summary['seconds']:.1f} s")
+        print(f"wrote {summary['figure']}")
+        return 0
+    if args.command == "localize":
+        from infomarl.envs.plume_search import COMMUNICATION_MODES
+        from infomarl.experiments.localize import POLICIES, LocalizeConfig, run_localize
+
+        for name in ("--agents", "--steps", "--particles"):
+            _positive(parser, name, getattr(args, name.strip("-")))
+        policies = POLICIES if args.policy == "all" else (args.policy,)
+        if args.policy != "all" and args.policy not in POLICIES:
+            parser.error(f"--policy must be one of {POLICIES} or 'all', got {args.policy!r}")
+        if args.communication not in COMMUNICATION_MODES:
+            parser.error(f"--communication must be one of {COMMUNICATION_MODES}, got "
+                         f"{args.communication!r}")
+        from pathlib import Path
+
+        if Path(args.out).exists() and not Path(args.out).is_dir():
+            parser.error(f"--out {args.out!r} is an existing file, not a directory")
+        summary = run_localize(LocalizeConfig(
+            num_agents=args.agents, num_steps=args.steps, policies=policies, seed=args.seed,
+            num_particles=args.particles, communication=args.communication, out=args.out,
+            progress=not args.no_progress))
+        print(f"{'policy':>8} {'info gain':>10} {'error m':>8} {'steps<5m':>9} {'dist m':>8}")
+        for name, s in summary["policies"].items():
+            steps = s["steps_to_error_below_5m"]
+            print(f"{name:>8} {s['cumulative_information_gain_nats']:10.2f} "
+                  f"{s['final_estimate_error_m']:8.2f} {str(steps):>9} "
+                  f"{s['distance_travelled_m']:8.1f}")
+        if "info_over_random_information_gain" in summary:
+            print(f"information gain, info / random: "
+                  f"{summary['info_over_random_information_gain']:.2f}x")
         print(f"wrote {summary['figure']}")
         return 0
     parser.error(f"unknown command {args.command!r}")

@@ -11,7 +11,7 @@ matplotlib.use("Agg")  # headless by default; a user's interactive backend is se
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["plot_filter_run", "posterior_histogram2d"]
+__all__ = ["plot_filter_run", "plot_localization", "posterior_histogram2d"]
 
 
 def posterior_histogram2d(xy: np.ndarray, weights: np.ndarray, bounds: np.ndarray,
@@ -95,6 +95,74 @@ def plot_filter_run(path: str | Path, *, bounds, field, track, values, particles
     ax.legend(lines, [line.get_label() for line in lines], fontsize=8, loc="center right")
     if title:
         fig.suptitle(title)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_localization(path, *, bounds, runs: dict, track_policy: str, particles, weights,
+                      truth, noise_std) -> Path:
+    """The four-panel localization figure.
+
+    Panels: (1) the domain with each agent's measurement track (``track_policy``), the
+    normalized posterior of the source location of agent 0 at the last step as shading, and
+    the true source as a black X; (2) each agent's concentration history with the 1-sigma
+    noise band (dashed); (3) the team's information gain per step (nats) for every policy;
+    (4) the cumulative information gain, log scale.
+
+    Args:
+        path: PNG file to write.
+        bounds: ``[[x_lo, x_hi], [y_lo, y_hi]]`` (m).
+        runs: policy name -> run dict of ``experiments.localize.run_policy``.
+        track_policy: the policy whose tracks and measurements panels 1-2 show.
+        particles: ``[N, 3]`` final particles of agent 0 of ``track_policy``.
+        weights: ``[N]`` their weights.
+        truth: ``[2]`` true source position (m).
+        noise_std: ``[T, A]`` sensor noise s.d. at each measurement.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    bounds = np.asarray(bounds)
+    run = runs[track_policy]
+    fig, axes = plt.subplots(2, 2, figsize=(13, 10), constrained_layout=True)
+    ax = axes[0, 0]
+    dens, xe, ye = posterior_histogram2d(particles[:, :2], weights, bounds, bins=100)
+    ax.pcolormesh(xe, ye, np.ma.masked_less_equal(dens, 1e-3), cmap="Greys", vmin=0, vmax=1)
+    pos = run["positions"]
+    colors = plt.get_cmap("tab10")
+    for a in range(pos.shape[1]):
+        ax.plot(pos[:, a, 0], pos[:, a, 1], "-", color=colors(a), lw=1.2, label=f"agent {a}")
+        ax.plot(pos[0, a, 0], pos[0, a, 1], "o", color=colors(a), ms=5)
+        ax.annotate(str(a), pos[-1, a], color=colors(a), fontsize=9, weight="bold")
+    ax.plot(*truth, "kx", ms=12, mew=3, label="true source")
+    ax.set(xlim=bounds[0], ylim=bounds[1], aspect="equal", xlabel="x (m)", ylabel="y (m)",
+           title=f"measurement tracks ({track_policy}) and final posterior")
+    ax.legend(fontsize=8, loc="lower left")
+
+    ax = axes[0, 1]
+    y = run["measurements"]
+    steps = np.arange(1, y.shape[0] + 1)
+    for a in range(y.shape[1]):
+        ax.plot(steps, y[:, a], color=colors(a), lw=0.9, label=f"agent {a}")
+        ax.plot(steps, y[:, a] + noise_std[:, a], "--", color=colors(a), lw=0.5)
+        ax.plot(steps, y[:, a] - noise_std[:, a], "--", color=colors(a), lw=0.5)
+    ax.set(xlabel="step", ylabel="concentration (g/m$^3$)",
+           title="concentration history (dashed: 1$\\sigma$ noise band)")
+    ax.legend(fontsize=8)
+
+    styles = {"info": "tab:blue", "cost": "tab:orange", "random": "tab:green"}
+    ax, ax_cum = axes[1, 0], axes[1, 1]
+    for name, r in runs.items():
+        gain = r["information_gain"].sum(axis=1)
+        s = np.arange(1, gain.size + 1)
+        ax.plot(s, gain, color=styles.get(name), lw=0.9, label=name)
+        ax_cum.semilogy(s, np.maximum(np.cumsum(gain), 1e-6), color=styles.get(name), label=name)
+    ax.set(xlabel="step", ylabel="D$_{KL}$ per step (nats, team sum)",
+           title="information gain per step")
+    ax.legend()
+    ax_cum.set(xlabel="step", ylabel="cumulative information gain (nats)",
+               title="cumulative information gain (log scale)")
+    ax_cum.legend()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 from functools import partial
+from types import MethodType
 from typing import NamedTuple
 
 import equinox as eqx
@@ -74,6 +75,8 @@ _LOG_2PI = math.log(2.0 * math.pi)
 # Query rows per vectorised block of the O(N^2) neighbour searches: bounds the working set to
 # ``_CHUNK x N`` distances (5 MB at N = 5000 in float32).
 _CHUNK = 256
+# Outer samples per vectorised block of nmc_eig.
+_NMC_CHUNK = 64
 
 
 class EIGResult(NamedTuple):
@@ -239,20 +242,34 @@ def _atoms(x: Array, log_w: Array) -> tuple[Array, Array]:
     return keep, jnp.where(keep, jnp.log(atom_w), -jnp.inf)
 
 
-def _knn_stats(queries: Array, points: Array, keep: Array, log_w_atoms: Array, k: int):
-    """For each query: distance to its k-th nearest atom among ``points[keep]``, the weight of
-    those k atoms, and the weight of an atom *coincident* with the query (distance exactly 0,
-    excluded from the search).
+def _kth_smallest(d: Array, k: int) -> Array:
+    """The ``k``-th smallest *distinct* value of ``d`` (``[..., N]``), by ``k`` masked minima.
 
-    Returns three arrays of shape ``[Nq]``.
+    Far faster than ``lax.top_k`` on the CPU (which sorts) for the small ``k`` used here.
+    """
+    m = jnp.full(d.shape[:-1], -jnp.inf, d.dtype)
+    for _ in range(k):
+        m = jnp.min(jnp.where(d > m[..., None], d, jnp.inf), axis=-1)
+    return m
+
+
+def _knn_stats(queries: Array, points: Array, keep: Array, log_w_atoms: Array, k: int):
+    """For each query: the radius of the ball holding its ``k`` nearest atoms among
+    ``points[keep]``, the weight of the atoms in that closed ball, and the weight of an atom
+    *coincident* with the query (distance exactly 0, excluded from the search).
+
+    Returns three arrays of shape ``[Nq]``. (Atoms tied at the k-th distance are all inside
+    the ball, so the mass is that of a ball, as the density estimate needs.)
     """
     w = jnp.exp(log_w_atoms)
 
     def one(q):
         d2 = jnp.sum((points - q) ** 2, axis=-1)
         tie = (d2 == 0.0) & keep
-        neg, idx = jax.lax.top_k(-jnp.where(tie | ~keep, jnp.inf, d2), k)
-        return jnp.sqrt(-neg[-1]), jnp.sum(w[idx]), jnp.sum(jnp.where(tie, w, 0.0))
+        d2 = jnp.where(tie | ~keep, jnp.inf, d2)
+        r2 = _kth_smallest(d2, k)
+        return (jnp.sqrt(r2), jnp.sum(jnp.where(d2 <= r2, w, 0.0)),
+                jnp.sum(jnp.where(tie, w, 0.0)))
 
     return jax.lax.map(one, queries, batch_size=_CHUNK)
 
@@ -328,11 +345,22 @@ def gaussian_entropy(cov: ArrayLike) -> Array:
         >>> float(gaussian_entropy(jnp.eye(2)))  # doctest: +ELLIPSIS
         2.837...
     """
-    cov = _check_cov("cov", cov)
+    return _gaussian_entropy(_check_cov("cov", cov))
+
+
+def _gaussian_entropy(cov: Array) -> Array:
     d = cov.shape[-1]
     chol = jnp.linalg.cholesky(cov)
     log_det = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), -1)
     return 0.5 * (d * (1.0 + _LOG_2PI) + log_det)
+
+
+def _regularized(cov: Array) -> Array:
+    """``cov + (1e-6 mean variance + tiny) I``: a sample set degenerate along a direction (a
+    fixed ``log_rate``, one repeated particle) still has a finite Gaussian summary."""
+    d = cov.shape[-1]
+    tiny = jnp.finfo(cov.dtype).tiny ** 0.5
+    return cov + (1e-6 * jnp.trace(cov) / d + tiny) * jnp.eye(d, dtype=cov.dtype)
 
 
 def _check_cov(name: str, cov) -> Array:
@@ -375,6 +403,11 @@ def gaussian_kl(mean_p: ArrayLike, cov_p: ArrayLike, mean_q: ArrayLike,
             raise ValueError(f"`{name}` must have a trailing axis of size {d} (the covariances' "
                              f"size), got shape {jnp.shape(m)}")
         check_finite(name, m)
+    return _gaussian_kl(mean_p, cov_p, mean_q, cov_q)
+
+
+def _gaussian_kl(mean_p: Array, cov_p: Array, mean_q: Array, cov_q: Array) -> Array:
+    d = cov_p.shape[-1]
     chol_p = jnp.linalg.cholesky(cov_p)
     chol_q = jnp.linalg.cholesky(cov_q)
     chol_q_b, chol_p_b = jnp.broadcast_arrays(chol_q, chol_p)
@@ -408,7 +441,9 @@ def entropy(belief, method: str = "knn", *, k: int = 3) -> Array:
             * ``"kde"``: leave-one-out resubstitution with a weighted Gaussian kernel density,
               bandwidth by Scott's rule ``ESS^(-1/(d+4))`` in whitened coordinates.
             * ``"gaussian"``: the closed form of a Gaussian with the belief's weighted
-              covariance (an upper bound on the entropy of any density of that covariance).
+              covariance (an upper bound on the entropy of any density of that covariance;
+              regularised by ``1e-6`` of the mean variance, so a degenerate belief gives a
+              large negative value rather than ``-inf``).
 
             The non-parametric estimators work in coordinates whitened by the weighted
             covariance (an exact affine change of variables, corrected by its log-determinant),
@@ -422,7 +457,7 @@ def entropy(belief, method: str = "knn", *, k: int = 3) -> Array:
     x, log_w, _ = _as_samples("belief", belief)
     if method == "gaussian":
         _, cov = _weighted_moments(x, log_w)
-        return gaussian_entropy(cov)
+        return _gaussian_entropy(_regularized(cov))
     if method == "kde":
         if x.shape[0] < 2:
             raise ValueError("`belief` must hold at least 2 samples for a kernel density")
@@ -444,7 +479,9 @@ def kl_divergence(p, q, method: str = "auto", *, k: int = 3) -> Array:
               ``q`` gives none. Raises if the supports differ. Under ``jit`` the supports are
               only compared when their arrays are the same objects; otherwise they are
               trusted.
-            * ``"gaussian"``: :func:`gaussian_kl` of the weighted moments.
+            * ``"gaussian"``: :func:`gaussian_kl` of the weighted moments (covariances
+              regularised by ``1e-6`` of their mean variance, so a direction along which both
+              sets are degenerate contributes ~0).
             * ``"knn"``: the k-nearest-neighbour estimator of Wang, Kulkarni & Verdu (2009)
               (also Perez-Cruz 2008), ``d/n sum_i log(nu_i / rho_i) + log(m / (n - 1))`` for
               equal weights, where ``rho_i`` (``nu_i``) is the distance from ``x_i`` to its
@@ -477,7 +514,7 @@ def kl_divergence(p, q, method: str = "auto", *, k: int = 3) -> Array:
     if method == "gaussian":
         mp, cp = _weighted_moments(xp, lwp)
         mq, cq = _weighted_moments(xq, lwq)
-        return gaussian_kl(mp, cp, mq, cq)
+        return _gaussian_kl(mp, _regularized(cp), mq, _regularized(cq))
     k = _check_k(k, min(xp.shape[0], xq.shape[0]), what="samples in `p` and `q`")
     return _knn_kl(xp, lwp, xq, lwq, k)
 
@@ -563,6 +600,21 @@ def _loglik(sensor, yf: tuple[Array, ...], mf: tuple[Array, ...]) -> Array:
     return sensor.log_likelihood(yf[0], mf[0])
 
 
+def _log_upper_bound(sensor, yf, mf, lw: Array, num_measurements: int) -> Array | None:
+    """An upper bound on ``lw_n + sum_j log p(y_j | mean_jn)`` over ``n``, broadcastable to
+    ``[S, M]`` (features as in :func:`_eig_mc`), or ``None`` for sensors without one."""
+    if isinstance(sensor, GaussianSensor):  # log p <= -log std - log(2 pi) / 2
+        const = sum(mf[2][j] for j in range(num_measurements))  # [S, 1, N]
+        return jnp.max(const + lw, -1)
+    if isinstance(sensor, PoissonSensor | ThresholdSensor):  # a pmf is <= 1
+        return jnp.max(lw)
+    if isinstance(sensor, LogNormalSensor):  # log p <= -log sigma - log(2 pi) / 2 - log y
+        log_y = sum(yf[0][j][..., 0] for j in range(num_measurements))  # [S, M]
+        const = -jnp.log(jnp.asarray(sensor.sigma)) - 0.5 * _LOG_2PI
+        return jnp.max(lw) + num_measurements * const - log_y
+    return None
+
+
 def _joint_loglik(sensor, yf, mf, num_measurements: int) -> Array:
     """``sum_j log p(y_j | mean_j)`` with the measurement axis ``j`` leading in every feature."""
     total = _loglik(sensor, tuple(f[0] for f in yf), tuple(f[0] for f in mf))
@@ -612,17 +664,24 @@ def _eig_mc(key: PRNGKey, belief: ParticleBelief, scenario: Scenario, sets: Arra
     mf_b = tuple(jnp.moveaxis(f, 1, 0)[..., None, :] for f in mf)
     mf_gen = tuple(jnp.moveaxis(f[..., idx], 1, 0) for f in mf)
     ll_gen = _joint_loglik(sensor, tuple(f[..., 0] for f in yf_b), mf_gen, num_meas)  # [S, M]
-    # log p(y_m) = logsumexp_n(lw_n + ll[s, m, n]). Stabilised by the generating particle's
-    # own term c (always one term of the sum, so the sum is >= 1 and never underflows); an
-    # overflow (another particle > 80 nats more likely) falls back to the two-pass form.
+    # log p(y_m) = logsumexp_n(lw_n + ll[s, m, n]) in ONE pass over [S, M, N] (a max pass
+    # first would double the cost), stabilised by s = the generating particle's own term c
+    # (always one term of the sum, so the sum is >= exp(c - s)). Where the sensor gives an upper
+    # bound U on every term, s = max(c, U - 60) makes overflow impossible; the generating term
+    # can then only underflow if it lies 147 nats below the bound. Other sensors use s = c and
+    # fall back to the two-pass form if the sum overflowed (c more than ~80 nats below another
+    # particle's term): that ``lax.cond`` turns into a select, running both, under ``vmap``.
     c = ll_gen + lw[idx]
+    bound = _log_upper_bound(sensor, yf_b, mf_b, lw, num_meas)
+    stab = c if bound is None else jnp.maximum(c, bound - 60.0)
 
     def full_ll():
         return _joint_loglik(sensor, yf_b, mf_b, num_meas) + lw
 
-    log_sum = jnp.log(jnp.sum(jnp.exp(full_ll() - c[..., None]), -1))
-    log_marginal = jax.lax.cond(jnp.all(jnp.isfinite(log_sum)), lambda: c + log_sum,
-                                lambda: logsumexp(full_ll(), -1))
+    log_marginal = stab + jnp.log(jnp.sum(jnp.exp(full_ll() - stab[..., None]), -1))
+    if bound is None:
+        log_marginal = jax.lax.cond(jnp.all(jnp.isfinite(log_marginal)), lambda: log_marginal,
+                                    lambda: logsumexp(full_ll(), -1))
     terms = ll_gen - log_marginal  # [S, M]
     eig = jnp.mean(terms, -1)
     stderr = jnp.std(terms, -1, ddof=1) / math.sqrt(num_outcomes) if num_outcomes > 1 else \
@@ -645,17 +704,21 @@ def _eig_exact(belief: ParticleBelief, scenario: Scenario, sets: Array,
     mf = tuple(jnp.moveaxis(f, 1, 0)[..., None, :] for f in _mean_features(sensor, means))
 
     lw_safe = jnp.maximum(lw, _IMPOSSIBLE)  # zero weights stay exactly 0 after exp, no NaN
-
-    def loglik():  # log p(y_g | theta_n), [S, G, N]; <= 0 for a pmf
-        return _joint_loglik(sensor, yf, mf, num_meas)
-
-    # A pmf is <= 1 and the weights are normalized, so 0 is a safe stabiliser; outcomes whose
-    # mixture probability underflows (< 1e-38 in float32) contribute nothing.
-    marginal = jnp.sum(jnp.exp(loglik() + lw_safe), -1)  # p(y_g) [S, G]
+    barrier = jax.lax.optimization_barrier
+    # Two passes over [S, G, N], each one fused reduction over the particles. The barriers keep
+    # XLA from sharing the passes' elementwise work or merging the later sums over outcomes
+    # into them, either of which materialises [S, G, N] arrays (4x slower on the CPU).
+    # Pass 1: p(y_g) = sum_n w_n p(y_g | theta_n). A pmf is <= 1 and the weights are
+    # normalized, so no stabiliser is needed; outcomes whose mixture probability underflows
+    # (< 1e-38 in float32) contribute nothing.
+    marginal = barrier(jnp.sum(jnp.exp(_joint_loglik(sensor, yf, mf, num_meas) + lw_safe), -1))
     log_marginal = jnp.where(marginal > 0, jnp.log(jnp.where(marginal > 0, marginal, 1.0)), 0.0)
-    ll = loglik()
-    terms = jnp.exp(ll + lw_safe) * (ll - log_marginal[..., None])  # w p (log p - log p(y))
-    eig = jnp.maximum(jnp.sum(terms, (-2, -1)), 0.0)  # >= 0 up to rounding (log-sum inequality)
+    # Pass 2: with r = log p(y_g | theta_n) - log p(y_g), the outcome's share of the EIG is
+    # p(y_g) sum_n w_n exp(r) r.
+    yf2, mf2, lw2, lm2 = barrier((yf, mf, lw_safe, log_marginal))
+    r = _joint_loglik(sensor, yf2, mf2, num_meas) - lm2[..., None]
+    per_outcome = barrier(jnp.sum(jnp.exp(r + lw2) * r, -1)) * marginal  # [S, G]
+    eig = jnp.maximum(jnp.sum(per_outcome, -1), 0.0)  # >= 0 up to rounding (log-sum inequality)
     tail = jnp.clip(1.0 - jnp.sum(marginal, -1), 0.0, 1.0)
     return EIGResult(eig, jnp.zeros_like(eig), tail)
 
@@ -844,14 +907,19 @@ def _obs_log_prob(model, design, latents: dict, y: Array, observation_site: str)
     return lp if site.get("scale") is None else site["scale"] * lp
 
 
-@partial(jax.jit, static_argnames=("model", "num_outer", "num_inner", "observation_site",
+@partial(jax.jit, static_argnames=("func", "num_outer", "num_inner", "observation_site",
                                    "latents"))
-def _nmc(key, model, design, num_outer, num_inner, observation_site, latents):
+def _nmc(key, owner, design, func, num_outer, num_inner, observation_site, latents):
+    model = owner if func is None else func if owner is None else partial(func, owner)
     key_outer, key_inner = jax.random.split(key)
+    # Outer samples in equal chunks (the last padded, its extra terms dropped): one loop body,
+    # a bounded working set of chunk x num_inner inner draws.
+    chunk = min(num_outer, _NMC_CHUNK)
+    num_chunks = -(-num_outer // chunk)
     sites = (*latents, observation_site)
-    outer = numpyro.infer.Predictive(model, num_samples=num_outer, return_sites=list(sites),
-                                     parallel=True)(key_outer, design)
-    inner_keys = jax.random.split(key_inner, num_outer)
+    outer = numpyro.infer.Predictive(model, num_samples=num_chunks * chunk,
+                                     return_sites=list(sites), parallel=True)(key_outer, design)
+    inner_keys = jax.random.split(key_inner, num_chunks * chunk)
     prior = numpyro.infer.Predictive(model, num_samples=num_inner, return_sites=list(latents),
                                      parallel=True)
     log_prob = partial(_obs_log_prob, model, design, observation_site=observation_site)
@@ -865,7 +933,9 @@ def _nmc(key, model, design, num_outer, num_inner, observation_site, latents):
         ll_inner = jax.vmap(lambda t: log_prob(t, y))(inner)
         return ll_outer - (logsumexp(ll_inner) - math.log(num_inner))
 
-    terms = jax.lax.map(one, (inner_keys, outer), batch_size=min(num_outer, 64))
+    blocks = jax.tree.map(lambda a: a.reshape(num_chunks, chunk, *a.shape[1:]),
+                          (inner_keys, outer))
+    terms = jax.lax.map(jax.vmap(one), blocks).reshape(-1)[:num_outer]
     eig = jnp.mean(terms)
     stderr = jnp.std(terms, ddof=1) / math.sqrt(num_outer) if num_outer > 1 else jnp.inf
     return EIGResult(eig, jnp.asarray(stderr, eig.dtype), jnp.zeros_like(eig))
@@ -891,8 +961,10 @@ def nmc_eig(key: PRNGKey, model, design, num_outer: int, num_inner: int,
     Args:
         key: PRNG key.
         model: a numpyro model function called as ``model(design)``: it samples the latent
-            sites from their prior and the observation site (``y=None`` by default). Hashable
-            (a module-level function or ``functools.partial`` of one is compiled once).
+            sites from their prior and the observation site (``y=None`` by default), e.g.
+            ``scenario.numpyro_model`` with ``design = xy [K, 2]``. A module-level function,
+            a ``functools.partial`` of hashable arguments, or a method of an equinox Module;
+            each distinct one is compiled once.
         design: the design, passed to ``model`` as its first argument (array or pytree).
         num_outer: ``N``, outer prior-predictive samples (> 0).
         num_inner: ``M``, inner prior samples per outer sample (> 0).
@@ -907,8 +979,22 @@ def nmc_eig(key: PRNGKey, model, design, num_outer: int, num_inner: int,
         raise TypeError(f"`model` must be a numpyro model function, got {type(model).__name__}")
     if not isinstance(observation_site, str):
         raise TypeError(f"`observation_site` must be a site name, got {observation_site!r}")
+    # An equinox Module (including a bound method such as ``scenario.numpyro_model``) is traced
+    # as a pytree, its static structure keying the compilation cache; a method of one is split
+    # into the module and its plain function; anything else must be hashable (static).
+    if isinstance(model, eqx.Module):
+        owner, func = model, None
+    elif isinstance(model, MethodType) and isinstance(model.__self__, eqx.Module):
+        owner, func = model.__self__, model.__func__
+    else:
+        owner, func = None, model
+        try:
+            hash(func)
+        except TypeError as err:
+            raise TypeError("`model` must be hashable: a function, a functools.partial of "
+                            "hashable arguments, or an equinox Module or method of one") from err
     latents = tuple(_latent_sites(model, design, observation_site))
-    return _nmc(key, model, design, num_outer, num_inner, observation_site, latents)
+    return _nmc(key, owner, design, func, num_outer, num_inner, observation_site, latents)
 
 
 def linear_gaussian_eig(prior_cov: ArrayLike, design: ArrayLike, noise_cov: ArrayLike) -> Array:
@@ -929,8 +1015,8 @@ def linear_gaussian_eig(prior_cov: ArrayLike, design: ArrayLike, noise_cov: Arra
 
     Example:
         >>> import jax.numpy as jnp
-        >>> float(linear_gaussian_eig(jnp.eye(1), jnp.ones((1, 1)), 1.0))  # 0.5 log 2
-        0.3465735912322998
+        >>> round(float(linear_gaussian_eig(jnp.eye(1), jnp.ones((1, 1)), 1.0)), 6)  # 0.5 log 2
+        0.346574
     """
     prior_cov = _check_cov("prior_cov", prior_cov)
     design = as_float_array("design", design)
@@ -989,7 +1075,9 @@ def _ksg_mi(x, y, k):
         dx = jnp.max(jnp.abs(x - xi), -1)
         dy = jnp.max(jnp.abs(y - yi), -1)
         dz = jnp.where(idx == i, jnp.inf, jnp.maximum(dx, dy))
-        eps = -jax.lax.top_k(-dz, k)[0][-1]
+        for _ in range(k - 1):  # drop the k - 1 nearest (one at a time: ties count)
+            dz = jnp.where(idx == jnp.argmin(dz), jnp.inf, dz)
+        eps = jnp.min(dz)
         n_x = jnp.maximum(jnp.sum(dx < eps) - 1, 0)  # strictly inside, self excluded
         n_y = jnp.maximum(jnp.sum(dy < eps) - 1, 0)
         return digamma(n_x + 1.0) + digamma(n_y + 1.0)

@@ -33,6 +33,7 @@ __all__ = [
     "UpdateInfo",
     "init",
     "build_kernel",
+    "build_team_kernel",
     "update",
     "run",
     "to_unconstrained",
@@ -121,16 +122,53 @@ def from_unconstrained(z: ArrayLike, prior: SourcePrior) -> tuple[SourceParams, 
     return SourceParams(pos[..., 0], pos[..., 1], z[..., 2]), log_jac
 
 
-def _log_target(z: Array, scenario: Scenario, log: MeasurementLog, log_temper: Array) -> Array:
-    """Log posterior density in unconstrained space given the log; slot weights ``log_temper``."""
+#: Slots per block when the random-walk target sums the log block by block.
+LOG_BLOCK = 64
+
+
+def _log_target(z: Array, scenario: Scenario, log: MeasurementLog, log_temper: Array,
+                blocked: bool = False) -> Array:
+    """Log posterior density in unconstrained space given the log; slot weights ``log_temper``.
+
+    With ``blocked`` the log is summed in blocks of :data:`LOG_BLOCK` slots over the filled
+    part only (a ``while`` loop: the cost follows the measurements held, not the capacity);
+    not reverse-differentiable, so HMC uses the plain masked sum.
+    """
     params, log_jac = from_unconstrained(z, scenario.prior)
     # The uniform box prior is constant inside; z-space never leaves the box.
     lp = scenario.prior.log_prob(params) + log_jac
-    active = log_temper > 0
-    terms = scenario.log_likelihood_terms(params, log.xy, log.y, mask=active)
-    ll = jnp.sum(jnp.where(active, log_temper * terms, 0.0))
+    capacity = log.capacity
+    block = min(LOG_BLOCK, capacity)
+    if blocked and capacity > block:
+        num_blocks = (log.size + block - 1) // block
+
+        def body(b, total):
+            start = jnp.minimum(b * block, capacity - block)
+            index = start + jnp.arange(block)
+            sl = lambda a: jax.lax.dynamic_slice_in_dim(a, start, block)
+            temper = jnp.where(index >= b * block, sl(log_temper), 0.0)  # no double counting
+            active = temper > 0
+            terms = scenario.log_likelihood_terms(params, sl(log.xy), sl(log.y), mask=active)
+            return total + jnp.sum(jnp.where(active, temper * terms, 0.0))
+
+        ll = jax.lax.fori_loop(0, num_blocks, body, jnp.zeros((), lp.dtype))
+    else:
+        active = log_temper > 0
+        terms = scenario.log_likelihood_terms(params, log.xy, log.y, mask=active)
+        ll = jnp.sum(jnp.where(active, log_temper * terms, 0.0))
     out = lp + ll
     return jnp.where(jnp.isnan(out), -jnp.inf, out)
+
+
+def _tempered(lw: Array, ll: Array, delta: Array) -> Array:
+    return lw + jnp.where(delta > 0, delta * ll, 0.0)
+
+
+def _batch_ll(params: SourceParams, scenario: Scenario, xy: Array, y: Array,
+              valid: Array) -> Array:
+    """``[N]`` joint log-likelihood of a measurement batch for each particle (NaN -> -inf)."""
+    ll = jax.vmap(lambda p: scenario.log_likelihood(p, xy, y, mask=valid))(params)
+    return jnp.where(jnp.isnan(ll), -jnp.inf, ll)
 
 
 def _ess_of(log_w: Array) -> Array:
@@ -160,7 +198,8 @@ def init(key: PRNGKey, scenario: Scenario, num_particles: int, capacity: int) ->
 
 def _rwmh_moves(key, z, scenario, log, temper, chol, num_steps):
     kernel = blackjax.mcmc.random_walk.build_additive_step()
-    logdensity = partial(_log_target, scenario=scenario, log=log, log_temper=temper)
+    logdensity = partial(_log_target, scenario=scenario, log=log, log_temper=temper,
+                         blocked=True)
     step = blackjax.mcmc.random_walk.normal(chol)
 
     def one_chain(key, z0):
@@ -277,25 +316,13 @@ def build_kernel(
         moved, _ = from_unconstrained(z, scenario.prior)
         return moved, acc, log_step_scale
 
-    def kernel(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike,
-               y: ArrayLike, valid: ArrayLike | None = None) -> tuple[FilterState, UpdateInfo]:
+    def prepare(state: FilterState, scenario: Scenario, xy, y, valid):
+        """Per filter: first reweighting, outlier check, and the log with the batch appended."""
         belief = state.belief
         dtype = belief.log_weights.dtype
-        n = belief.num_particles
-        # One measurement (xy[2], y[]) or a batch taken together (xy[B, 2], y[B], valid[B]).
-        xy = jnp.asarray(xy, dtype).reshape(-1, 2)
-        y = jnp.asarray(y, dtype).reshape(-1)
         batch = y.shape[0]
-        valid = (jnp.ones((batch,), bool) if valid is None
-                 else jnp.broadcast_to(jnp.asarray(valid, bool), (batch,)))
-        threshold = ess_threshold * n
-
-        def new_ll(params):
-            ll = jax.vmap(lambda p: scenario.log_likelihood(p, xy, y, mask=valid))(params)
-            return jnp.where(jnp.isnan(ll), -jnp.inf, ll)
-
+        ll0 = _batch_ll(belief.particles, scenario, xy, y, valid)
         log_w0 = belief.normalized_log_weights()
-        ll0 = new_ll(belief.particles)
         outlier = ~jnp.isfinite(logsumexp(log_w0 + ll0))
         accepted = valid & ~outlier
         num_new = jnp.sum(accepted.astype(jnp.int32))
@@ -304,87 +331,143 @@ def build_kernel(
         for b in range(batch):
             slots.append(log.count % log.capacity)
             log = log.append(xy[b], y[b], valid=accepted[b])
-        base_temper = log.mask.astype(dtype)
+        slots = jnp.stack(slots)
+        return log_w0, ll0, outlier, accepted, log, slots, log.mask.astype(dtype), log_overflow
 
-        def tempered(lw, ll, delta):
-            return lw + jnp.where(delta > 0, delta * ll, 0.0)
+    def choose_delta(lw, ll, remaining, last, threshold):
+        # Largest delta in (0, remaining] whose reweighting keeps ESS >= threshold.
+        dtype = lw.dtype
+        ok_all = _ess_of(_tempered(lw, ll, remaining)) >= threshold
 
-        def choose_delta(lw, ll, remaining, last):
-            # Largest delta in (0, remaining] whose reweighting keeps ESS >= threshold.
-            ok_all = _ess_of(tempered(lw, ll, remaining)) >= threshold
+        def bisect(_, bounds):
+            lo, hi = bounds
+            mid = 0.5 * (lo + hi)
+            good = _ess_of(_tempered(lw, ll, mid)) >= threshold
+            return jnp.where(good, mid, lo), jnp.where(good, hi, mid)
 
-            def bisect(_, bounds):
-                lo, hi = bounds
-                mid = 0.5 * (lo + hi)
-                good = _ess_of(tempered(lw, ll, mid)) >= threshold
-                return jnp.where(good, mid, lo), jnp.where(good, hi, mid)
+        lo, _ = jax.lax.fori_loop(0, 30, bisect, (jnp.zeros((), dtype), remaining))
+        # A floor on delta bounds the number of stages when few particles survive at all.
+        delta = jnp.maximum(lo, jnp.minimum(remaining, 1.0 / max_tempering_stages))
+        return jnp.where(ok_all | last, remaining, delta)
 
-            lo, _ = jax.lax.fori_loop(0, 30, bisect, (jnp.zeros((), dtype), remaining))
-            # A floor on delta bounds the number of stages when few particles survive at all.
-            delta = jnp.maximum(lo, jnp.minimum(remaining, 1.0 / max_tempering_stages))
-            return jnp.where(ok_all | last, remaining, delta)
+    class Carry(NamedTuple):
+        key: Array
+        params: SourceParams
+        log_w: Array
+        ll: Array
+        lam: Array
+        increment: Array
+        stage: Array
+        moves: Array
+        acc_sum: Array
+        log_step_scale: Array
 
-        class Carry(NamedTuple):
-            key: Array
-            params: SourceParams
-            log_w: Array
-            ll: Array
-            lam: Array
-            increment: Array
-            stage: Array
-            moves: Array
-            acc_sum: Array
-            log_step_scale: Array
+    def team_kernel(keys: PRNGKey, states: FilterState, scenario: Scenario, xy: ArrayLike,
+                    y: ArrayLike, valid: ArrayLike) -> tuple[FilterState, UpdateInfo]:
+        n = states.belief.log_weights.shape[-1]
+        dtype = states.belief.log_weights.dtype
+        threshold = ess_threshold * n
+        xy = jnp.asarray(xy, dtype)
+        y = jnp.asarray(y, dtype)
+        valid = jnp.asarray(valid, bool)
+        (log_w0, ll0, outlier, accepted, logs, slots, base_temper,
+         log_overflow) = jax.vmap(prepare, in_axes=(0, None, 0, 0, 0))(states, scenario, xy, y,
+                                                                       valid)
+        num_filters = log_w0.shape[0]
 
         def cond(c: Carry):
-            return (c.lam < 1.0) & ~outlier
+            return jnp.any((c.lam < 1.0) & ~outlier)
 
-        def body(c: Carry) -> Carry:
-            key, key_move = jax.random.split(c.key)
+        def reweight(c: Carry, outlier_i, accepted_i, slots_i, base_i):
+            active = (c.lam < 1.0) & ~outlier_i
             remaining = 1.0 - c.lam
             last = c.stage + 1 >= max_tempering_stages
-            delta = choose_delta(c.log_w, c.ll, remaining, last)
-            unnorm = tempered(c.log_w, c.ll, delta)
+            delta = choose_delta(c.log_w, c.ll, remaining, last, threshold)
+            unnorm = _tempered(c.log_w, c.ll, delta)
             inc = logsumexp(unnorm)
-            log_w = unnorm - inc
+            log_w = jnp.where(active, unnorm - inc, c.log_w)
             done = (delta >= remaining) | last
-            lam = jnp.where(done, 1.0, c.lam + delta)
-            do_move = _ess_of(log_w) < threshold * (1.0 + 1e-4)
-            temper = base_temper
-            for b, slot in enumerate(slots):
-                temper = temper.at[slot].set(jnp.where(accepted[b], lam, temper[slot]))
+            lam = jnp.where(active, jnp.where(done, 1.0, c.lam + delta), c.lam)
+            do_move = active & (_ess_of(log_w) < threshold * (1.0 + 1e-4))
+            temper = base_i.at[slots_i].set(jnp.where(accepted_i, lam, base_i[slots_i]))
+            return log_w, lam, jnp.where(active, inc, 0.0), active, do_move, temper
+
+        def body(c: Carry) -> Carry:
+            split = jax.vmap(jax.random.split)(c.key)
+            key, key_move = split[:, 0], split[:, 1]
+            log_w, lam, inc, active, do_move, temper = jax.vmap(reweight)(
+                c, outlier, accepted, slots, base_temper)
 
             def moved(_):
-                params, acc, lss = resample_move(key_move, c.params, log_w, log, temper, scenario,
+                def one(k, params, lw, log, tmp, lss):
+                    return resample_move(k, params, lw, log, tmp, scenario, lss)
+
+                params, acc, lss = jax.vmap(one)(key_move, c.params, log_w, logs, temper,
                                                  c.log_step_scale)
-                return params, jnp.full((n,), -jnp.log(n), dtype), new_ll(params), acc, lss
+                ll = jax.vmap(_batch_ll, in_axes=(0, None, 0, 0, 0))(params, scenario, xy, y,
+                                                                     valid)
+                return params, ll, acc, lss
 
-            def kept(_):
-                return c.params, log_w, c.ll, jnp.zeros((), dtype), c.log_step_scale
+            def skipped(_):
+                return c.params, c.ll, jnp.zeros((num_filters,), dtype), c.log_step_scale
 
-            params, log_w, ll, acc, lss = jax.lax.cond(do_move, moved, kept, None)
-            return Carry(key, params, log_w, ll, lam, c.increment + inc, c.stage + 1,
-                         c.moves + do_move.astype(jnp.int32), c.acc_sum + acc, lss)
+            m_params, m_ll, m_acc, m_lss = jax.lax.cond(jnp.any(do_move), moved, skipped, None)
+            pick = lambda a, b: jnp.where(do_move.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+            params = jax.tree.map(pick, m_params, c.params)
+            equal = jnp.full_like(log_w, -jnp.log(n))
+            return Carry(key, params, pick(equal, log_w), pick(m_ll, c.ll), lam,
+                         c.increment + inc, c.stage + active.astype(jnp.int32),
+                         c.moves + do_move.astype(jnp.int32),
+                         c.acc_sum + jnp.where(do_move, m_acc, 0.0),
+                         pick(m_lss, c.log_step_scale))
 
-        init_carry = Carry(key, belief.particles, log_w0, ll0, jnp.zeros((), dtype),
-                           jnp.zeros((), dtype), jnp.zeros((), jnp.int32),
-                           jnp.zeros((), jnp.int32), jnp.zeros((), dtype), state.log_step_scale)
+        zeros = jnp.zeros((num_filters,), dtype)
+        izeros = jnp.zeros((num_filters,), jnp.int32)
+        init_carry = Carry(jnp.asarray(keys), states.belief.particles, log_w0, ll0, zeros,
+                           zeros, izeros, izeros, zeros, states.log_step_scale)
         c = jax.lax.while_loop(cond, body, init_carry)
         # D_KL(post || prior) = E_post[log p(y | theta)] - log p(y | past), valid after moves.
         w = jnp.exp(c.log_w)
-        expected_ll = jnp.sum(jnp.where(w > 0, w * c.ll, 0.0))
+        expected_ll = jnp.sum(jnp.where(w > 0, w * c.ll, 0.0), axis=-1)
         info_gain = jnp.where(outlier, 0.0, jnp.maximum(expected_ll - c.increment, 0.0))
         new_belief = ParticleBelief(c.params, c.log_w)
         # ESS the plain (untempered) reweighting would have had.
-        ess = jnp.where(outlier, belief.ess(), _ess_of(log_w0 + ll0))
+        plain_ess = jax.vmap(_ess_of)(log_w0 + ll0)
+        ess = jnp.where(outlier, jax.vmap(ParticleBelief.ess)(states.belief), plain_ess)
         acc = jnp.where(c.moves > 0, c.acc_sum / jnp.maximum(c.moves, 1), jnp.nan)
-        new_state = FilterState(new_belief, log, state.log_evidence + c.increment,
-                                c.log_step_scale, state.num_updates + 1)
+        new_states = FilterState(new_belief, logs, states.log_evidence + c.increment,
+                                 c.log_step_scale, states.num_updates + 1)
         info = UpdateInfo(ess, acc, c.moves > 0, c.increment, info_gain, outlier, log_overflow,
                           c.stage, c.moves)
-        return new_state, info
+        return new_states, info
 
+    def kernel(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike,
+               y: ArrayLike, valid: ArrayLike | None = None) -> tuple[FilterState, UpdateInfo]:
+        dtype = state.belief.log_weights.dtype
+        # One measurement (xy[2], y[]) or a batch taken together (xy[B, 2], y[B], valid[B]).
+        xy = jnp.asarray(xy, dtype).reshape(-1, 2)
+        y = jnp.asarray(y, dtype).reshape(-1)
+        valid = (jnp.ones(y.shape, bool) if valid is None
+                 else jnp.broadcast_to(jnp.asarray(valid, bool), y.shape))
+        add = lambda v: jnp.asarray(v)[None]
+        new, info = team_kernel(add(key), jax.tree.map(add, state), scenario, add(xy), add(y),
+                                add(valid))
+        return jax.tree.map(lambda v: v[0], new), jax.tree.map(lambda v: v[0], info)
+
+    kernel.team = team_kernel
     return kernel
+
+
+def build_team_kernel(**options):
+    """The kernel for a team of filters: ``team_kernel(keys[A], states[A], scenario, xy[A, B, 2],
+    y[A, B], valid[A, B]) -> (states, infos)``, every output with a leading axis ``A``.
+
+    Equivalent to ``jax.vmap(build_kernel(**options))`` but faster: the tempering loop and the
+    resample-move branch are decided for the whole team (a move runs, batched, only when some
+    filter needs one), whereas under a plain ``vmap`` every stage computes the moves of every
+    filter. ``options`` are those of :func:`build_kernel`.
+    """
+    return build_kernel(**options).team
 
 
 @partial(jax.jit, static_argnames=("options",))

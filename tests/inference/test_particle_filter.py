@@ -319,3 +319,21 @@ def test_batch_of_measurements_with_valid_mask():
     assert int(none.log.count) == 0 and float(info.log_evidence_increment) == 0.0
     with pytest.raises(ValueError, match="valid"):
         pf.update(jax.random.key(1), state, scenario, xy[:2], y[:2], jnp.array([True]))
+
+
+def test_team_kernel_equals_vmapped_kernel():
+    scenario = linear_scenario(sigma=0.1)
+    a = 3
+    states = jax.vmap(lambda k: pf.init(k, scenario, 200, 4))(
+        jax.random.split(jax.random.key(0), a))
+    keys = jax.random.split(jax.random.key(1), a)
+    xy = jnp.array([[[1.0, 0.0]], [[2.0, 0.0]], [[0.5, 0.0]]])
+    y = jnp.array([[1.2], [2.9], [0.6]])
+    valid = jnp.ones((a, 1), bool)
+    team, tinfo = jax.jit(pf.build_team_kernel())(keys, states, scenario, xy, y, valid)
+    single, sinfo = jax.jit(jax.vmap(pf.build_kernel(), in_axes=(0, 0, None, 0, 0, 0)))(
+        keys, states, scenario, xy, y, valid)
+    assert bool(tinfo.resampled.any())
+    np.testing.assert_array_equal(tinfo.num_stages, sinfo.num_stages)
+    np.testing.assert_allclose(team.belief.array(), single.belief.array(), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(team.log_evidence, single.log_evidence, rtol=1e-5)

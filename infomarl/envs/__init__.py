@@ -1,0 +1,6 @@
+"""Environments: the JAX functional multi-agent API, PlumeSearch, and PettingZoo adapters."""
+
+from infomarl.envs.base import Box, Discrete, MultiAgentEnv
+from infomarl.envs.plume_search import MOVES, PlumeSearch, PlumeSearchState
+
+__all__ = ["MultiAgentEnv", "Box", "Discrete", "PlumeSearch", "PlumeSearchState", "MOVES"]
