@@ -221,9 +221,18 @@ class PlumeSearch(MultiAgentEnv):
         return eye | (links & kept)
 
     def actions_to_velocity(self, actions: Array) -> Array:
-        """``[A]`` move indices or ``[A, 2]`` unit velocities -> displacements ``[A, 2]`` (m)."""
+        """``[A]`` move indices or ``[A, 2]`` unit velocities -> displacements ``[A, 2]`` (m).
+
+        Under ``jit`` an index outside ``0..8`` or a non-finite velocity raises at run time
+        (``equinox.error_if``); continuous velocities are clipped to ``[-1, 1]``.
+        """
         if self.action_mode == "discrete":
+            actions = jnp.asarray(actions)
+            actions = eqx.error_if(actions, (actions < 0) | (actions >= len(MOVES)),
+                                   "PlumeSearch: a discrete action is outside 0..8")
             return jnp.asarray(MOVES)[actions] * self.max_speed
+        actions = eqx.error_if(actions, ~jnp.isfinite(actions),
+                               "PlumeSearch: a continuous action is not finite")
         return jnp.clip(actions, -1.0, 1.0) * self.max_speed
 
     def check_actions(self, actions: dict) -> Array:

@@ -14,6 +14,7 @@ from tqdm.auto import tqdm
 
 from infomarl.envs.plume_search import PlumeSearch
 from infomarl.experiments.demo import default_scenario
+from infomarl.plumes.source import SourceParams
 from infomarl.policies.heuristics import (
     Heuristic,
     cost_weight_motion,
@@ -21,7 +22,6 @@ from infomarl.policies.heuristics import (
     random_motion,
     team_actions_dict,
 )
-from infomarl.plumes.source import SourceParams
 
 __all__ = ["LocalizeConfig", "POLICIES", "make_policy", "run_policy", "run_localize"]
 

@@ -803,6 +803,14 @@ def expected_information_gain(
       candidates are estimated more precisely than the ``stderr`` of each. Estimates may be
       slightly negative where the EIG is ~0.
 
+    Cost: the Monte Carlo path makes one fused pass over ``K x M x N`` likelihoods (plus the
+    ``K x N`` plume means); the exact path two passes over ``K x (C+1) x N`` (Poisson) or
+    ``K x 2 x N`` (threshold). For ``GaussianSensor``, ``LogNormalSensor``, ``PoissonSensor``
+    and ``ThresholdSensor`` the per-particle factors of the likelihood are computed once per
+    candidate, not per outcome; other sensors call their ``log_likelihood`` (and, for the
+    log-sum-exp, need a rarely taken fallback, which ``vmap`` evaluates anyway). ``tail_mass``
+    is accurate to float rounding (~1e-7 in float32).
+
     Args:
         key: PRNG key (used by the Monte Carlo path only).
         belief: the current ``ParticleBelief`` (``N`` particles).

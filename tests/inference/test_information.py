@@ -31,6 +31,7 @@ from infomarl.inference.information import (
     nmc_eig,
 )
 from infomarl.plumes import (
+    AbstractSensor,
     GaussianPlume,
     GaussianSensor,
     LogNormalSensor,
@@ -271,6 +272,29 @@ def test_loglik_tables_match_the_sensors():
         impossible = np.isneginf(ref)
         assert np.all(got[impossible] <= -1e29), type(sensor).__name__
         np.testing.assert_allclose(got[~impossible], ref[~impossible], rtol=1e-5, atol=1e-5)
+
+
+class PlainGaussianSensor(AbstractSensor):
+    """A Gaussian sensor the EIG kernels do not know: it takes the generic likelihood path."""
+
+    sigma: float = 1.0
+
+    def distribution(self, mean):
+        return dist.Normal(jnp.asarray(mean), self.sigma)
+
+    def check_measurement(self, y, name="y"):
+        pass
+
+
+def test_generic_sensor_path_matches_the_hoisted_one():
+    # Same outcomes (same key, same numpyro Normal), so the same estimate up to rounding.
+    belief = gaussian_prior_belief(256)
+    known = expected_information_gain(jax.random.key(3), belief, linear_scenario(1.0),
+                                      SINGLE_ROWS, 32)
+    generic = Scenario(LinearPositionPlume(), PlainGaussianSensor(1.0), PRIOR)
+    other = expected_information_gain(jax.random.key(3), belief, generic, SINGLE_ROWS, 32)
+    np.testing.assert_allclose(other.eig, known.eig, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(other.stderr, known.stderr, rtol=1e-4, atol=1e-5)
 
 
 # =============================================================================================
