@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import functools
-
 import gymnasium
 import jax
 import numpy as np
@@ -43,14 +41,16 @@ class JaxParallelEnv(ParallelEnv):
         self._step = jax.jit(lambda key, state, actions: env.step_env(key, state, actions))
         self._state = None
         self._key = None
+        # One space object per agent, returned on every call (as PettingZoo expects).
+        self._observation_spaces = {a: _gym_space(env.observation_space(a))
+                                    for a in self.possible_agents}
+        self._action_spaces = {a: _gym_space(env.action_space(a)) for a in self.possible_agents}
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019 - one space object per agent, as required
     def observation_space(self, agent):
-        return _gym_space(self.env.observation_space(agent))
+        return self._observation_spaces[agent]
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019
     def action_space(self, agent):
-        return _gym_space(self.env.action_space(agent))
+        return self._action_spaces[agent]
 
     def reset(self, seed=None, options=None):
         if seed is None:

@@ -23,7 +23,8 @@ from infomarl.policies.heuristics import (
     team_actions_dict,
 )
 
-__all__ = ["LocalizeConfig", "POLICIES", "make_policy", "run_policy", "run_localize"]
+__all__ = ["LocalizeConfig", "POLICIES", "make_policy", "make_advance", "run_policy",
+           "run_localize", "sample_release", "summarize"]
 
 POLICIES = ("info", "cost", "random")
 
@@ -74,16 +75,11 @@ def _check_out(out) -> Path:
     return path
 
 
-def run_policy(key, env: PlumeSearch, policy: Heuristic, source: SourceParams,
-               num_steps: int, chunk: int = 25, progress=None) -> dict:
-    """Run one policy for ``num_steps`` from ``env.reset(key, source)``.
+def make_advance(env: PlumeSearch, policy: Heuristic, chunk: int):
+    """A jitted ``advance(key, state) -> (state, records)`` running ``chunk`` steps of a policy.
 
-    Returns numpy arrays: ``positions [T + 1, A, 2]``, ``measurements [T, A]``,
-    ``information_gain [T, A]``, ``estimate_error [T, A]``, ``distance [T, A]``, the final
-    ``state`` and ``compile_s`` / ``run_s`` timings.
+    Build it once per (env, policy) and reuse it across seeds: it compiles on the first call.
     """
-    key_reset, key_run = jax.random.split(key)
-    _, state = env.reset(key_reset, source)
 
     @jax.jit
     def advance(key, state):
@@ -95,6 +91,25 @@ def run_policy(key, env: PlumeSearch, policy: Heuristic, source: SourceParams,
                            info["estimate_error"], info["distance"])
 
         return jax.lax.scan(body, state, jax.random.split(key, chunk))
+
+    return advance
+
+
+def run_policy(key, env: PlumeSearch, policy: Heuristic, source: SourceParams,
+               num_steps: int, chunk: int = 25, progress=None, advance=None) -> dict:
+    """Run one policy for ``num_steps`` from ``env.reset(key, source)``.
+
+    Args:
+        advance: a :func:`make_advance` function to reuse (built here when ``None``).
+
+    Returns numpy arrays: ``positions [T + 1, A, 2]``, ``measurements [T, A]``,
+    ``information_gain [T, A]``, ``estimate_error [T, A]``, ``distance [T, A]``, the final
+    ``state`` and ``compile_s`` / ``run_s`` timings (``compile_s`` includes the first chunk).
+    """
+    key_reset, key_run = jax.random.split(key)
+    _, state = env.reset(key_reset, source)
+    if advance is None:
+        advance = make_advance(env, policy, chunk)
 
     records, start = [], time.perf_counter()
     compile_s = None
@@ -130,6 +145,14 @@ def summarize(run: dict, threshold_m: float = 5.0) -> dict:
     }
 
 
+def sample_release(key, scenario) -> SourceParams:
+    """A release in the upwind part of the default domain (x in [10, 60] m, y in [20, 80] m,
+    ``log_rate`` within 0.5 of the prior mean), so that there is a plume inside the domain."""
+    u = jax.random.uniform(key, (3,))
+    return SourceParams(10.0 + 50.0 * u[0], 20.0 + 60.0 * u[1],
+                        scenario.prior.log_rate_mean + 0.5 * (2 * u[2] - 1))
+
+
 def run_localize(config: LocalizeConfig = LocalizeConfig()) -> dict:
     """Run the policies on one release; write ``localize.png`` and ``summary.json``.
 
@@ -146,10 +169,7 @@ def run_localize(config: LocalizeConfig = LocalizeConfig()) -> dict:
                       num_particles=config.num_particles, communication=config.communication)
     key = jax.random.key(config.seed)
     key_src, key_runs = jax.random.split(key)
-    # The release: drawn from the prior's upwind part so there is a plume to find.
-    u = jax.random.uniform(key_src, (3,))
-    source = SourceParams(10.0 + 50.0 * u[0], 20.0 + 60.0 * u[1],
-                          scenario.prior.log_rate_mean + 0.5 * (2 * u[2] - 1))
+    source = sample_release(key_src, scenario)
     runs = {}
     total = config.num_steps * len(config.policies)
     with tqdm(total=total, desc="localize", disable=not config.progress, unit="step") as bar:
