@@ -37,6 +37,7 @@ __all__ = [
     "update",
     "run",
     "to_unconstrained",
+    "prefix_buckets",
     "from_unconstrained",
     "MOVE_METHODS",
 ]
@@ -122,40 +123,46 @@ def from_unconstrained(z: ArrayLike, prior: SourcePrior) -> tuple[SourceParams, 
     return SourceParams(pos[..., 0], pos[..., 1], z[..., 2]), log_jac
 
 
-#: Slots per block when the random-walk target sums the log block by block.
-LOG_BLOCK = 64
+def prefix_buckets(capacity: int) -> tuple[int, ...]:
+    """Static prefix lengths the MCMC target may sum the log over: ``C/16, C/8, ..., C``.
+
+    Measurements fill a log from slot 0, so until it wraps only a prefix is in use; the
+    rejuvenation target sums the smallest bucket that covers it (a ``lax.switch``), so a
+    move costs what the log holds, not its capacity.
+    """
+    sizes = {min(capacity, max(8, -(-capacity // d // 8) * 8)) for d in (16, 8, 4, 2)}
+    return tuple(sorted(sizes | {capacity}))
+
+
+def _bucket_index(prefixes: tuple[int, ...], size: Array) -> Array:
+    """Index of the smallest prefix bucket ``>= size``."""
+    return jnp.sum(jnp.asarray(prefixes)[:-1] < size).astype(jnp.int32)
 
 
 def _log_target(z: Array, scenario: Scenario, log: MeasurementLog, log_temper: Array,
-                blocked: bool = False) -> Array:
+                bucket: Array | None = None) -> Array:
     """Log posterior density in unconstrained space given the log; slot weights ``log_temper``.
 
-    With ``blocked`` the log is summed in blocks of :data:`LOG_BLOCK` slots over the filled
-    part only (a ``while`` loop: the cost follows the measurements held, not the capacity);
-    not reverse-differentiable, so HMC uses the plain masked sum.
+    ``bucket`` (an index into :func:`prefix_buckets`) limits the sum to a prefix of the log
+    holding every weighted slot; ``None`` sums all slots.
     """
     params, log_jac = from_unconstrained(z, scenario.prior)
     # The uniform box prior is constant inside; z-space never leaves the box.
     lp = scenario.prior.log_prob(params) + log_jac
-    capacity = log.capacity
-    block = min(LOG_BLOCK, capacity)
-    if blocked and capacity > block:
-        num_blocks = (log.size + block - 1) // block
 
-        def body(b, total):
-            start = jnp.minimum(b * block, capacity - block)
-            index = start + jnp.arange(block)
-            sl = lambda a: jax.lax.dynamic_slice_in_dim(a, start, block)
-            temper = jnp.where(index >= b * block, sl(log_temper), 0.0)  # no double counting
+    def summed(p):
+        def ll(_):
+            temper = log_temper[:p]
             active = temper > 0
-            terms = scenario.log_likelihood_terms(params, sl(log.xy), sl(log.y), mask=active)
-            return total + jnp.sum(jnp.where(active, temper * terms, 0.0))
+            terms = scenario.log_likelihood_terms(params, log.xy[:p], log.y[:p], mask=active)
+            return jnp.sum(jnp.where(active, temper * terms, 0.0))
 
-        ll = jax.lax.fori_loop(0, num_blocks, body, jnp.zeros((), lp.dtype))
+        return ll
+
+    if bucket is None:
+        ll = summed(log.capacity)(None)
     else:
-        active = log_temper > 0
-        terms = scenario.log_likelihood_terms(params, log.xy, log.y, mask=active)
-        ll = jnp.sum(jnp.where(active, log_temper * terms, 0.0))
+        ll = jax.lax.switch(bucket, [summed(p) for p in prefix_buckets(log.capacity)], None)
     out = lp + ll
     return jnp.where(jnp.isnan(out), -jnp.inf, out)
 
@@ -196,41 +203,38 @@ def init(key: PRNGKey, scenario: Scenario, num_particles: int, capacity: int) ->
                        jnp.zeros((), dtype), jnp.zeros((), jnp.int32))
 
 
-def _rwmh_moves(key, z, scenario, log, temper, chol, num_steps):
+def _run_chains(key, z, init, step, num_steps):
+    """``num_steps`` MCMC transitions from each row of ``z``; ``(positions, mean acceptance)``."""
+
+    def one_chain(key, z0):
+        def body(state, k):
+            state, info = step(k, state)
+            return state, info.acceptance_rate
+
+        state, acc = jax.lax.scan(body, init(z0), jax.random.split(key, num_steps))
+        return state.position, jnp.mean(acc)
+
+    return jax.vmap(one_chain)(jax.random.split(key, z.shape[0]), z)
+
+
+def _rwmh_moves(key, z, scenario, log, temper, bucket, chol, num_steps):
     kernel = blackjax.mcmc.random_walk.build_additive_step()
     logdensity = partial(_log_target, scenario=scenario, log=log, log_temper=temper,
-                         blocked=True)
-    step = blackjax.mcmc.random_walk.normal(chol)
-
-    def one_chain(key, z0):
-        def body(state, k):
-            state, info = kernel(k, state, logdensity, step)
-            return state, info.acceptance_rate
-
-        state = blackjax.mcmc.random_walk.init(z0, logdensity)
-        state, acc = jax.lax.scan(body, state, jax.random.split(key, num_steps))
-        return state.position, jnp.mean(acc)
-
-    keys = jax.random.split(key, z.shape[0])
-    return jax.vmap(one_chain)(keys, z)
+                         bucket=bucket)
+    proposal = blackjax.mcmc.random_walk.normal(chol)
+    return _run_chains(key, z, lambda z0: blackjax.mcmc.random_walk.init(z0, logdensity),
+                       lambda k, state: kernel(k, state, logdensity, proposal), num_steps)
 
 
-def _hmc_moves(key, z, scenario, log, temper, inv_mass, step_size, num_steps,
+def _hmc_moves(key, z, scenario, log, temper, bucket, inv_mass, step_size, num_steps,
                num_integration_steps):
     kernel = blackjax.mcmc.hmc.build_kernel()
-    logdensity = partial(_log_target, scenario=scenario, log=log, log_temper=temper)
-
-    def one_chain(key, z0):
-        def body(state, k):
-            state, info = kernel(k, state, logdensity, step_size, inv_mass, num_integration_steps)
-            return state, info.acceptance_rate
-
-        state = blackjax.mcmc.hmc.init(z0, logdensity)
-        state, acc = jax.lax.scan(body, state, jax.random.split(key, num_steps))
-        return state.position, jnp.mean(acc)
-
-    keys = jax.random.split(key, z.shape[0])
-    return jax.vmap(one_chain)(keys, z)
+    logdensity = partial(_log_target, scenario=scenario, log=log, log_temper=temper,
+                         bucket=bucket)
+    return _run_chains(
+        key, z, lambda z0: blackjax.mcmc.hmc.init(z0, logdensity),
+        lambda k, state: kernel(k, state, logdensity, step_size, inv_mass,
+                                num_integration_steps), num_steps)
 
 
 def build_kernel(
@@ -289,7 +293,7 @@ def build_kernel(
     if target_acceptance is None:
         target_acceptance = 0.3 if move == "rwmh" else 0.7
 
-    def resample_move(key, params, log_w, log, temper, scenario, log_step_scale):
+    def resample_move(key, params, log_w, log, temper, bucket, scenario, log_step_scale):
         key_resample, key_move = jax.random.split(key)
         n = log_w.shape[0]
         idx = resampler(key_resample, jax.nn.softmax(log_w), n)
@@ -306,10 +310,11 @@ def build_kernel(
         s = step_scale * jnp.exp(log_step_scale)
         if move == "rwmh":
             chol = jnp.linalg.cholesky(cov)
-            z, acc = _rwmh_moves(key_move, z, scenario, log, temper, s * chol, num_mcmc_steps)
+            z, acc = _rwmh_moves(key_move, z, scenario, log, temper, bucket, s * chol,
+                                 num_mcmc_steps)
         else:
-            z, acc = _hmc_moves(key_move, z, scenario, log, temper, cov, s, num_mcmc_steps,
-                                num_integration_steps)
+            z, acc = _hmc_moves(key_move, z, scenario, log, temper, bucket, cov, s,
+                                num_mcmc_steps, num_integration_steps)
         acc = jnp.mean(acc)
         if adapt_step:
             log_step_scale = jnp.clip(log_step_scale + 0.5 * (acc - target_acceptance), -5, 3)
@@ -399,8 +404,11 @@ def build_kernel(
                 c, outlier, accepted, slots, base_temper)
 
             def moved(_):
+                # One prefix bucket for the whole team: unbatched, so the switch stays a switch.
+                bucket = _bucket_index(prefix_buckets(logs.capacity), jnp.max(logs.size))
+
                 def one(k, params, lw, log, tmp, lss):
-                    return resample_move(k, params, lw, log, tmp, scenario, lss)
+                    return resample_move(k, params, lw, log, tmp, bucket, scenario, lss)
 
                 params, acc, lss = jax.vmap(one)(key_move, c.params, log_w, logs, temper,
                                                  c.log_step_scale)
