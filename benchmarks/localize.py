@@ -41,15 +41,25 @@ def _interval(values) -> dict:
 
 
 def _throughput(env, num_envs, steps=50) -> float:
-    keys = jax.random.split(jax.random.key(0), num_envs)
-    _, states = jax.vmap(env.reset)(keys)
-    acts = {a: jnp.zeros((num_envs,), jnp.int32) for a in env.agents}
+    """Environment steps per second; ``num_envs = 1`` runs one env without ``vmap``.
+
+    (Under ``vmap`` over environments the filters' tempering loop and move branch become
+    ``select``s and every stage computes every move, so one env is measured unbatched.)
+    """
+    if num_envs == 1:
+        _, states = env.reset(jax.random.key(0))
+        acts = {a: jnp.zeros((), jnp.int32) for a in env.agents}
+        step = env.step
+    else:
+        _, states = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), num_envs))
+        acts = {a: jnp.zeros((num_envs,), jnp.int32) for a in env.agents}
+        step = jax.vmap(env.step)
 
     @jax.jit
     def run(states, key):
         def body(states, k):
-            ks = jax.random.split(k, num_envs)
-            _, states, *_ = jax.vmap(env.step)(ks, states, acts)
+            ks = k if num_envs == 1 else jax.random.split(k, num_envs)
+            _, states, *_ = step(ks, states, acts)
             return states, None
         return jax.lax.scan(body, states, jax.random.split(key, steps))[0]
 
