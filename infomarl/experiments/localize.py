@@ -108,6 +108,7 @@ def run_policy(key, env: PlumeSearch, policy: Heuristic, source: SourceParams,
     """
     key_reset, key_run = jax.random.split(key)
     _, state = env.reset(key_reset, source)
+    positions0 = np.asarray(state.positions)[None]
     if advance is None:
         advance = make_advance(env, policy, chunk)
 
@@ -124,7 +125,6 @@ def run_policy(key, env: PlumeSearch, policy: Heuristic, source: SourceParams,
             progress.update(chunk)
     run_s = time.perf_counter() - start - compile_s
     cat = [np.concatenate([np.asarray(r[i]) for r in records])[:num_steps] for i in range(5)]
-    positions0 = np.asarray(env.reset(key_reset, source)[1].positions)[None]
     return {"positions": np.concatenate([positions0, cat[0]]), "measurements": cat[1],
             "information_gain": cat[2], "estimate_error": cat[3], "distance": cat[4],
             "state": state, "compile_s": compile_s, "run_s": run_s}
