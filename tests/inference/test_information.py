@@ -300,7 +300,8 @@ def test_generic_sensor_path_matches_the_hoisted_one():
 # =============================================================================================
 # Property: on a simulated release, the plume edge beats far upwind
 # =============================================================================================
-@settings(max_examples=10, deadline=None)
+# derandomize: the same 10 examples on every run, so CI is reproducible (fixed keys, fixed cases).
+@settings(max_examples=10, deadline=None, derandomize=True)
 @given(wind=st.floats(0.0, 2 * math.pi), x0=st.floats(30.0, 70.0), y0=st.floats(30.0, 70.0),
        log_rate=st.floats(-1.0, 1.0), stability=st.sampled_from(["C", "D"]),
        seed=st.integers(0, 2**16))
