@@ -131,7 +131,7 @@ class PlumeSearch(MultiAgentEnv):
                 raise ValueError(f"unknown `start` {start!r}; 'downwind', 'random' or [A, 2]")
             self.start, self.start_positions = start, None
         else:
-            pos = jnp.asarray(start, jnp.float32)
+            pos = jnp.asarray(start, jnp.result_type(float))
             if pos.shape != (self.n_agents, 2) or not bool(jnp.all(jnp.isfinite(pos))):
                 raise ValueError(f"`start` must be finite positions [{self.n_agents}, 2], got "
                                  f"shape {pos.shape}")
@@ -196,14 +196,16 @@ class PlumeSearch(MultiAgentEnv):
         if source is None:
             source = SourceParams(*(v[0] for v in self.scenario.prior.sample(key_src, 1)))
         else:
-            source = SourceParams(*(jnp.asarray(v, jnp.float32) for v in source))
-        positions = self.initial_positions(key_pos)
+            source = SourceParams(*(jnp.asarray(v, jnp.result_type(float)) for v in source))
+        dtype = jnp.result_type(float)  # float32, or float64 under JAX_ENABLE_X64
+        positions = self.initial_positions(key_pos).astype(dtype)
         filters = jax.vmap(lambda k: particle_filter.init(
             k, self.scenario, self.num_particles, self.capacity))(
             jax.random.split(key_filters, self.n_agents))
         a = self.n_agents
-        state = PlumeSearchState(source, positions, filters, jnp.zeros(a), jnp.zeros(a),
-                                 jnp.zeros(a, jnp.int32), jnp.zeros((), jnp.int32))
+        state = PlumeSearchState(source, positions, filters, jnp.zeros(a, dtype),
+                                 jnp.zeros(a, dtype), jnp.zeros(a, jnp.int32),
+                                 jnp.zeros((), jnp.int32))
         return self.get_obs(state), state
 
     def adjacency(self, key: PRNGKey, positions: Array) -> Array:
@@ -250,9 +252,11 @@ class PlumeSearch(MultiAgentEnv):
         actions = self.check_actions(actions)
         key_noise, key_links, key_filters = jax.random.split(key, 3)
         lo, hi = self.scenario.prior.lo, self.scenario.prior.hi
+        dtype = state.positions.dtype
         new_pos = jnp.clip(state.positions + self.actions_to_velocity(actions), lo, hi)
+        new_pos = new_pos.astype(dtype)
         moved = jnp.linalg.norm(new_pos - state.positions, axis=-1)
-        y = self.scenario.simulate(key_noise, state.source, new_pos)
+        y = self.scenario.simulate(key_noise, state.source, new_pos).astype(dtype)
         adj = self.adjacency(key_links, new_pos)
         sent = jnp.sum(adj & ~jnp.eye(self.n_agents, dtype=bool), axis=0).astype(jnp.int32)
 
@@ -269,9 +273,10 @@ class PlumeSearch(MultiAgentEnv):
                                       jnp.broadcast_to(y, (a, a)), adj)
             gain = infos.information_gain
         else:
-            filters, gain = state.filters, jnp.zeros(self.n_agents)
+            filters, gain = state.filters, jnp.zeros(self.n_agents, dtype)
 
-        new_state = PlumeSearchState(state.source, new_pos, filters, y, state.distance + moved,
+        new_state = PlumeSearchState(state.source, new_pos, filters, y,
+                                     (state.distance + moved).astype(dtype),
                                      state.messages + sent, state.step + 1)
         obs = self.get_obs(new_state)
         done = new_state.step >= self.max_steps
