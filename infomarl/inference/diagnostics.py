@@ -13,12 +13,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from infomarl._compat import restore_submodule_attributes
 from infomarl.inference.belief import ParticleBelief
 from infomarl.plumes.source import PARAM_NAMES, SourceParams
 from infomarl.types import PRNGKey
-
-restore_submodule_attributes("numpyro")
 
 __all__ = ["to_inference_data", "summary", "rhat", "ess", "ARVIZ_MAJOR"]
 

@@ -834,8 +834,9 @@ def expected_information_gain(
 
     Example:
         >>> import jax
-        >>> from infomarl.experiments.demo import default_scenario
-        >>> sc = default_scenario()
+        >>> from infomarl.plumes import GaussianPlume, GaussianSensor, Scenario, SourcePrior
+        >>> sc = Scenario(GaussianPlume(wind_speed=3.0, stability="C"),
+        ...               GaussianSensor(sigma=1e-3, relative=0.1), SourcePrior())
         >>> b = ParticleBelief.from_prior(jax.random.key(0), sc, 256)
         >>> res = expected_information_gain(jax.random.key(1), b, sc,
         ...                                 jax.numpy.array([[50.0, 50.0], [90.0, 50.0]]))

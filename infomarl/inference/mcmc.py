@@ -6,14 +6,11 @@ import jax
 import jax.numpy as jnp
 from numpyro.infer import MCMC, NUTS
 
-from infomarl._compat import restore_submodule_attributes
 from infomarl._validation import check_positive_int
 from infomarl.inference.belief import ParticleBelief
 from infomarl.inference.diagnostics import to_inference_data
 from infomarl.plumes.source import PARAM_NAMES, Scenario
 from infomarl.types import ArrayLike, PRNGKey
-
-restore_submodule_attributes("numpyro")
 
 __all__ = ["nuts"]
 

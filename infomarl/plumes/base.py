@@ -11,7 +11,9 @@ import numpyro.distributions as dist
 from infomarl._compat import restore_submodule_attributes
 from infomarl.types import Array, ArrayLike, PRNGKey
 
-restore_submodule_attributes("numpyro")  # in case arviz made numpyro a lazy module
+# The first numpyro import of every infomarl module goes through here (inference imports plumes
+# before it samples anything), so one repair covers arviz having made numpyro a lazy module.
+restore_submodule_attributes("numpyro")
 
 if TYPE_CHECKING:
     from infomarl.plumes.source import SourceParams
