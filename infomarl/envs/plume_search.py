@@ -11,7 +11,8 @@ import numpy as np
 
 from infomarl._validation import check_positive_int, is_concrete
 from infomarl.envs.base import Box, Discrete, MultiAgentEnv, stack_actions
-from infomarl.inference import particle_filter
+from infomarl.inference import decentralized, particle_filter
+from infomarl.inference.decentralized import SharingState
 from infomarl.inference.particle_filter import FilterState
 from infomarl.plumes.source import Scenario, SourceParams
 from infomarl.types import Array, PRNGKey
@@ -37,8 +38,11 @@ class PlumeSearchState(NamedTuple):
         filters: the agents' ``FilterState``s stacked on a leading axis ``A``.
         last_measurement: ``[A]`` each agent's latest own measurement.
         distance: ``[A]`` distance travelled (m).
-        messages: ``[A]`` messages sent so far (one per measurement forwarded per link).
+        messages: ``[A]`` messages sent so far (one per measurement transmitted per link,
+            lost or not).
         step: steps taken (int32).
+        sharing: relay / de-duplication bookkeeping of the measurement sharing
+            (:class:`~infomarl.inference.decentralized.SharingState`).
     """
 
     source: SourceParams
@@ -48,6 +52,7 @@ class PlumeSearchState(NamedTuple):
     distance: Array
     messages: Array
     step: Array
+    sharing: SharingState
 
 
 class PlumeSearch(MultiAgentEnv):
@@ -58,7 +63,10 @@ class PlumeSearch(MultiAgentEnv):
     into its *own* particle filter. What reaches whom is the ``communication`` setting:
     ``"full"`` (everyone hears everyone), ``"range"`` (neighbours within ``comm_range`` m),
     ``"none"`` (own measurements only); each forwarded message is lost with probability
-    ``message_loss``.
+    ``message_loss``. The fusion is
+    :func:`infomarl.inference.decentralized.measurement_sharing`: with ``max_hops > 1``
+    agents relay what they heard (one hop per step) and each measurement is assimilated once
+    per agent.
 
     Args:
         scenario: the ``Scenario``; its prior box is the domain and the source's prior.
@@ -68,6 +76,8 @@ class PlumeSearch(MultiAgentEnv):
         communication: ``"full"``, ``"range"`` or ``"none"``.
         comm_range: radius of ``"range"`` communication (m).
         message_loss: probability a forwarded measurement is dropped.
+        max_hops: hops a measurement travels (1: direct neighbours only; more relays it
+            through teammates, a step per hop).
         max_speed: distance moved per step at full speed (m).
         action_mode: ``"discrete"`` (:data:`MOVES`: stay + 8 directions) or ``"continuous"``
             (a velocity in ``[-1, 1]^2`` times ``max_speed``).
@@ -95,13 +105,15 @@ class PlumeSearch(MultiAgentEnv):
     filter_options: tuple = eqx.field(static=True)
     comm_range: float
     message_loss: float
+    max_hops: int = eqx.field(static=True)
     max_speed: float
     start: str | Array = eqx.field(static=True)
     start_positions: Array | None
 
     def __init__(self, scenario: Scenario, num_agents: int = 5, max_steps: int = 300, *,
                  num_particles: int = 1024, communication: str = "full",
-                 comm_range: float = 30.0, message_loss: float = 0.0, max_speed: float = 2.0,
+                 comm_range: float = 30.0, message_loss: float = 0.0, max_hops: int = 1,
+                 max_speed: float = 2.0,
                  action_mode: str = "discrete", belief_updates: bool = True,
                  start="downwind", filter_options: tuple = ()):
         if not isinstance(scenario, Scenario):
@@ -124,6 +136,7 @@ class PlumeSearch(MultiAgentEnv):
         self.communication, self.action_mode = communication, action_mode
         self.comm_range, self.message_loss = float(comm_range), float(message_loss)
         self.max_speed, self.belief_updates = float(max_speed), bool(belief_updates)
+        self.max_hops = check_positive_int("max_hops", max_hops)
         particle_filter.build_kernel(**dict(filter_options))  # validate eagerly
         self.filter_options = tuple(sorted(dict(filter_options).items()))
         if isinstance(start, str):
@@ -203,24 +216,35 @@ class PlumeSearch(MultiAgentEnv):
             k, self.scenario, self.num_particles, self.capacity))(
             jax.random.split(key_filters, self.n_agents))
         a = self.n_agents
+        team = self.fusion.init(key_filters, a, 1, 1)  # only its sharing state is used
         state = PlumeSearchState(source, positions, filters, jnp.zeros(a, dtype),
                                  jnp.zeros(a, dtype), jnp.zeros(a, jnp.int32),
-                                 jnp.zeros((), jnp.int32))
+                                 jnp.zeros((), jnp.int32), team.shared)
         return self.get_obs(state), state
 
-    def adjacency(self, key: PRNGKey, positions: Array) -> Array:
-        """``[A, A]`` boolean: ``adj[i, j]`` = agent ``i`` receives agent ``j``'s measurement."""
+    @property
+    def fusion(self) -> decentralized.FusionScheme:
+        """The measurement-sharing scheme the agents' filters are updated with."""
+        return decentralized.measurement_sharing(
+            self.scenario, max_hops=self.max_hops,
+            max_batch=1 if self.communication == "none" else None, **dict(self.filter_options))
+
+    def graph(self, positions: Array) -> decentralized.CommGraph:
+        """The communication graph at ``positions[A, 2]`` (before message loss)."""
         a = self.n_agents
-        eye = jnp.eye(a, dtype=bool)
         if self.communication == "none":
-            return eye
-        if self.communication == "full":
+            links = jnp.eye(a, dtype=bool)
+        elif self.communication == "full":
             links = jnp.ones((a, a), bool)
         else:
             d = jnp.linalg.norm(positions[:, None] - positions[None], axis=-1)
             links = d <= self.comm_range
-        kept = jax.random.uniform(key, (a, a)) >= self.message_loss
-        return eye | (links & kept)
+        return decentralized.comm_graph(links, self.message_loss)
+
+    def adjacency(self, key: PRNGKey, positions: Array) -> Array:
+        """``[A, A]`` boolean: ``adj[i, j]`` = agent ``i`` receives agent ``j``'s measurement
+        directly this step (one draw of the message loss)."""
+        return decentralized.sample_links(key, self.graph(positions))
 
     def actions_to_velocity(self, actions: Array) -> Array:
         """``[A]`` move indices or ``[A, 2]`` unit velocities -> displacements ``[A, 2]`` (m).
@@ -250,34 +274,28 @@ class PlumeSearch(MultiAgentEnv):
 
     def step_env(self, key: PRNGKey, state: PlumeSearchState, actions: dict):
         actions = self.check_actions(actions)
-        key_noise, key_links, key_filters = jax.random.split(key, 3)
+        key_noise, key_fusion = jax.random.split(key)
         lo, hi = self.scenario.prior.lo, self.scenario.prior.hi
         dtype = state.positions.dtype
         new_pos = jnp.clip(state.positions + self.actions_to_velocity(actions), lo, hi)
         new_pos = new_pos.astype(dtype)
         moved = jnp.linalg.norm(new_pos - state.positions, axis=-1)
         y = self.scenario.simulate(key_noise, state.source, new_pos).astype(dtype)
-        adj = self.adjacency(key_links, new_pos)
-        sent = jnp.sum(adj & ~jnp.eye(self.n_agents, dtype=bool), axis=0).astype(jnp.int32)
-
+        graph = self.graph(new_pos)
         if self.belief_updates:
-            team = particle_filter.build_team_kernel(**dict(self.filter_options))
-            a = self.n_agents
-            keys = jax.random.split(key_filters, a)
-            if self.communication == "none":
-                filters, infos = team(keys, state.filters, self.scenario, new_pos[:, None],
-                                      y[:, None], jnp.ones((a, 1), bool))
-            else:  # agent i assimilates every measurement j it heard (adj[i, j]) jointly
-                filters, infos = team(keys, state.filters, self.scenario,
-                                      jnp.broadcast_to(new_pos, (a, a, 2)),
-                                      jnp.broadcast_to(y, (a, a)), adj)
-            gain = infos.information_gain
-        else:
-            filters, gain = state.filters, jnp.zeros(self.n_agents, dtype)
+            team = decentralized.Team(state.filters, state.sharing, state.step)
+            team, team_info = self.fusion.step(key_fusion, team, graph, new_pos, y)
+            filters, sharing = team.filters, team.shared
+            gain, sent = team_info.filters.information_gain, team_info.messages
+        else:  # a bare world: every agent transmits its measurement on each of its links
+            filters, sharing = state.filters, state.sharing
+            gain = jnp.zeros(self.n_agents, dtype)
+            off = graph.adjacency & ~jnp.eye(self.n_agents, dtype=bool)
+            sent = jnp.sum(off, axis=0).astype(jnp.int32)
 
         new_state = PlumeSearchState(state.source, new_pos, filters, y,
                                      (state.distance + moved).astype(dtype),
-                                     state.messages + sent, state.step + 1)
+                                     state.messages + sent, state.step + 1, sharing)
         obs = self.get_obs(new_state)
         done = new_state.step >= self.max_steps
         rewards = {a: gain[i] for i, a in enumerate(self.agents)}

@@ -140,15 +140,18 @@ def _bucket_index(prefixes: tuple[int, ...], size: Array) -> Array:
 
 
 def _log_target(z: Array, scenario: Scenario, log: MeasurementLog, log_temper: Array,
-                bucket: Array | None = None) -> Array:
+                bucket: Array | None = None, factor_fn=None, factor_coeffs=None) -> Array:
     """Log posterior density in unconstrained space given the log; slot weights ``log_temper``.
 
     ``bucket`` (an index into :func:`prefix_buckets`) limits the sum to a prefix of the log
-    holding every weighted slot; ``None`` sums all slots.
+    holding every weighted slot; ``None`` sums all slots. ``factor_fn(params, coeffs)`` adds
+    an extra log-likelihood factor (e.g. the fused likelihood of teammates' data).
     """
     params, log_jac = from_unconstrained(z, scenario.prior)
     # The uniform box prior is constant inside; z-space never leaves the box.
     lp = scenario.prior.log_prob(params) + log_jac
+    if factor_fn is not None:
+        lp = lp + factor_fn(params, factor_coeffs)
 
     def summed(p):
         def ll(_):
@@ -217,20 +220,20 @@ def _run_chains(key, z, init, step, num_steps):
     return jax.vmap(one_chain)(jax.random.split(key, z.shape[0]), z)
 
 
-def _rwmh_moves(key, z, scenario, log, temper, bucket, chol, num_steps):
+def _rwmh_moves(key, z, scenario, log, temper, bucket, chol, num_steps, factor=(None, None)):
     kernel = blackjax.mcmc.random_walk.build_additive_step()
     logdensity = partial(_log_target, scenario=scenario, log=log, log_temper=temper,
-                         bucket=bucket)
+                         bucket=bucket, factor_fn=factor[0], factor_coeffs=factor[1])
     proposal = blackjax.mcmc.random_walk.normal(chol)
     return _run_chains(key, z, lambda z0: blackjax.mcmc.random_walk.init(z0, logdensity),
                        lambda k, state: kernel(k, state, logdensity, proposal), num_steps)
 
 
 def _hmc_moves(key, z, scenario, log, temper, bucket, inv_mass, step_size, num_steps,
-               num_integration_steps):
+               num_integration_steps, factor=(None, None)):
     kernel = blackjax.mcmc.hmc.build_kernel()
     logdensity = partial(_log_target, scenario=scenario, log=log, log_temper=temper,
-                         bucket=bucket)
+                         bucket=bucket, factor_fn=factor[0], factor_coeffs=factor[1])
     return _run_chains(
         key, z, lambda z0: blackjax.mcmc.hmc.init(z0, logdensity),
         lambda k, state: kernel(k, state, logdensity, step_size, inv_mass,
@@ -248,6 +251,7 @@ def build_kernel(
     target_acceptance: float | None = None,
     adapt_step: bool = True,
     max_tempering_stages: int = 16,
+    factor_fn=None,
 ):
     """Build the pure filter kernel ``kernel(key, state, scenario, xy, y) -> (state, info)``.
 
@@ -272,6 +276,13 @@ def build_kernel(
         adapt_step: adapt ``log_step_scale`` by ``0.5 * (acceptance - target)`` per move.
         max_tempering_stages: at most this many stages per measurement (>= 1); the last one
             takes whatever of the likelihood is left. ``1`` disables tempering.
+        factor_fn: optional ``factor_fn(params, coeffs[R]) -> log-factor`` (``params`` of any
+            batch shape), *linear* in ``coeffs``: an extra log-likelihood term beyond the
+            measurement log, e.g. teammates' likelihood fused by consensus
+            (:mod:`infomarl.inference.decentralized`). The team kernel then takes
+            ``factor=(previous[A, R], new[A, R])``: the target moves from ``previous`` to
+            ``new`` coefficients (tempered with the batch), and MCMC moves target the log plus
+            the factor.
 
     The kernel is pure and jittable with static shapes; ``jax.vmap`` it over a leading axis
     of states (e.g. one filter per agent).
@@ -293,7 +304,11 @@ def build_kernel(
     if target_acceptance is None:
         target_acceptance = 0.3 if move == "rwmh" else 0.7
 
-    def resample_move(key, params, log_w, log, temper, bucket, scenario, log_step_scale):
+    if factor_fn is not None and not callable(factor_fn):
+        raise TypeError(f"`factor_fn` must be callable, got {type(factor_fn).__name__}")
+
+    def resample_move(key, params, log_w, log, temper, bucket, scenario, log_step_scale,
+                      coeffs=None):
         key_resample, key_move = jax.random.split(key)
         n = log_w.shape[0]
         idx = resampler(key_resample, jax.nn.softmax(log_w), n)
@@ -311,22 +326,29 @@ def build_kernel(
         if move == "rwmh":
             chol = jnp.linalg.cholesky(cov)
             z, acc = _rwmh_moves(key_move, z, scenario, log, temper, bucket, s * chol,
-                                 num_mcmc_steps)
+                                 num_mcmc_steps, (factor_fn, coeffs))
         else:
             z, acc = _hmc_moves(key_move, z, scenario, log, temper, bucket, cov, s,
-                                num_mcmc_steps, num_integration_steps)
+                                num_mcmc_steps, num_integration_steps, (factor_fn, coeffs))
         acc = jnp.mean(acc)
         if adapt_step:
             log_step_scale = jnp.clip(log_step_scale + 0.5 * (acc - target_acceptance), -5, 3)
         moved, _ = from_unconstrained(z, scenario.prior)
         return moved, acc, log_step_scale
 
-    def prepare(state: FilterState, scenario: Scenario, xy, y, valid):
+    def batch_ll(params, scenario, xy, y, valid, increment):
+        ll = _batch_ll(params, scenario, xy, y, valid)
+        if factor_fn is not None:
+            extra = factor_fn(params, increment)
+            ll = ll + jnp.where(jnp.isnan(extra), -jnp.inf, extra)
+        return ll
+
+    def prepare(state: FilterState, scenario: Scenario, xy, y, valid, increment):
         """Per filter: first reweighting, outlier check, and the log with the batch appended."""
         belief = state.belief
         dtype = belief.log_weights.dtype
         batch = y.shape[0]
-        ll0 = _batch_ll(belief.particles, scenario, xy, y, valid)
+        ll0 = batch_ll(belief.particles, scenario, xy, y, valid, increment)
         log_w0 = belief.normalized_log_weights()
         outlier = ~jnp.isfinite(logsumexp(log_w0 + ll0))
         accepted = valid & ~outlier
@@ -368,17 +390,26 @@ def build_kernel(
         log_step_scale: Array
 
     def team_kernel(keys: PRNGKey, states: FilterState, scenario: Scenario, xy: ArrayLike,
-                    y: ArrayLike, valid: ArrayLike) -> tuple[FilterState, UpdateInfo]:
+                    y: ArrayLike, valid: ArrayLike,
+                    factor: tuple[Array, Array] | None = None) -> tuple[FilterState, UpdateInfo]:
         n = states.belief.log_weights.shape[-1]
         dtype = states.belief.log_weights.dtype
         threshold = ess_threshold * n
         xy = jnp.asarray(xy, dtype)
         y = jnp.asarray(y, dtype)
         valid = jnp.asarray(valid, bool)
+        num_filters = y.shape[0]
+        if (factor is None) != (factor_fn is None):
+            raise ValueError("pass `factor=(previous, new)` exactly when the kernel was built "
+                             "with `factor_fn`")
+        if factor is None:
+            prev_c = new_c = jnp.zeros((num_filters, 0), dtype)
+        else:
+            prev_c, new_c = (jnp.asarray(f, dtype) for f in factor)
+        incr_c = new_c - prev_c
         (log_w0, ll0, outlier, accepted, logs, slots, base_temper,
-         log_overflow) = jax.vmap(prepare, in_axes=(0, None, 0, 0, 0))(states, scenario, xy, y,
-                                                                       valid)
-        num_filters = log_w0.shape[0]
+         log_overflow) = jax.vmap(prepare, in_axes=(0, None, 0, 0, 0, 0))(
+            states, scenario, xy, y, valid, incr_c)
 
         def cond(c: Carry):
             return jnp.any((c.lam < 1.0) & ~outlier)
@@ -407,13 +438,15 @@ def build_kernel(
                 # One prefix bucket for the whole team: unbatched, so the switch stays a switch.
                 bucket = _bucket_index(prefix_buckets(logs.capacity), jnp.max(logs.size))
 
-                def one(k, params, lw, log, tmp, lss):
-                    return resample_move(k, params, lw, log, tmp, bucket, scenario, lss)
+                def one(k, params, lw, log, tmp, lss, coeffs):
+                    return resample_move(k, params, lw, log, tmp, bucket, scenario, lss, coeffs)
 
+                # The factor is tempered with the batch: previous + lam * increment.
+                coeffs = prev_c + lam[:, None] * incr_c
                 params, acc, lss = jax.vmap(one)(key_move, c.params, log_w, logs, temper,
-                                                 c.log_step_scale)
-                ll = jax.vmap(_batch_ll, in_axes=(0, None, 0, 0, 0))(params, scenario, xy, y,
-                                                                     valid)
+                                                 c.log_step_scale, coeffs)
+                ll = jax.vmap(batch_ll, in_axes=(0, None, 0, 0, 0, 0))(params, scenario, xy, y,
+                                                                       valid, incr_c)
                 return params, ll, acc, lss
 
             def skipped(_):
@@ -450,7 +483,8 @@ def build_kernel(
         return new_states, info
 
     def kernel(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike,
-               y: ArrayLike, valid: ArrayLike | None = None) -> tuple[FilterState, UpdateInfo]:
+               y: ArrayLike, valid: ArrayLike | None = None,
+               factor: tuple[Array, Array] | None = None) -> tuple[FilterState, UpdateInfo]:
         dtype = state.belief.log_weights.dtype
         # One measurement (xy[2], y[]) or a batch taken together (xy[B, 2], y[B], valid[B]).
         xy = jnp.asarray(xy, dtype).reshape(-1, 2)
@@ -458,8 +492,10 @@ def build_kernel(
         valid = (jnp.ones(y.shape, bool) if valid is None
                  else jnp.broadcast_to(jnp.asarray(valid, bool), y.shape))
         add = lambda v: jnp.asarray(v)[None]
+        if factor is not None:
+            factor = tuple(add(f) for f in factor)
         new, info = team_kernel(add(key), jax.tree.map(add, state), scenario, add(xy), add(y),
-                                add(valid))
+                                add(valid), factor)
         return jax.tree.map(lambda v: v[0], new), jax.tree.map(lambda v: v[0], info)
 
     kernel.team = team_kernel
