@@ -294,14 +294,12 @@ def _check_step_inputs(team: Team, graph: CommGraph, scenario: Scenario, xy, y):
                          f"got {jnp.shape(xy)} and {jnp.shape(y)}")
     if is_concrete(xy, y):
         scenario.check_inputs(xy, y)
-    n = team.filters.belief.log_weights.shape[-1]
-    probe = jax.tree.map(lambda v: v[0], team.filters.belief.particles)
-    try:
-        jax.eval_shape(lambda p: scenario.log_likelihood(
-            jax.tree.map(lambda v: v[0], p), xy, y), probe)
-    except Exception as err:  # noqa: BLE001 - re-raised with context
-        raise ValueError(f"the team's particles ({n} per agent) do not fit `scenario`: "
-                         f"{err}") from err
+    if is_concrete(team.filters.belief.particles):
+        lp = scenario.prior.log_prob(team.filters.belief.particles)
+        held = np.asarray(team.filters.belief.log_weights) > -np.inf
+        if not np.all(np.isfinite(np.asarray(lp))[held]):
+            raise ValueError("the team's particles lie outside `scenario`'s prior support: "
+                             "was the team built for another scenario?")
 
 
 def _team_keys(key: PRNGKey, num_agents: int):
