@@ -46,7 +46,7 @@ from jax.sharding import PartitionSpec as P
 
 from infomarl._validation import check_positive_int, is_concrete
 from infomarl.inference import particle_filter
-# TODO(cmc) from infomarl.inference._consensus_mc import ConsensusResult, consensus_monte_carlo
+from infomarl.inference._consensus_mc import ConsensusResult, consensus_monte_carlo
 from infomarl.inference.belief import ParticleBelief
 from infomarl.inference.information import kl_divergence
 from infomarl.inference.particle_filter import FilterState, UpdateInfo
