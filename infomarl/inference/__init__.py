@@ -1,6 +1,13 @@
 """Beliefs over sources: particle filters, NUTS, information utilities, diagnostics."""
 
-from infomarl.inference import diagnostics, information, mcmc, particle_filter, resampling
+from infomarl.inference import (
+    decentralized,
+    diagnostics,
+    information,
+    mcmc,
+    particle_filter,
+    resampling,
+)
 from infomarl.inference.belief import MeasurementLog, ParticleBelief
 from infomarl.inference.information import (
     EIGResult,
@@ -32,6 +39,7 @@ __all__ = [
     "linear_gaussian_eig",
     "action_mutual_information",
     "particle_filter",
+    "decentralized",
     "mcmc",
     "information",
     "diagnostics",

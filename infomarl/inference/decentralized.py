@@ -652,7 +652,8 @@ def likelihood_consensus(scenario: Scenario, *, num_rounds: int = 10, clip: floa
                                      alive[:, None], factor=(prev, new))
         filters = jax.tree.map(lambda n_, o: jnp.where(
             alive.reshape((-1,) + (1,) * (n_.ndim - 1)), n_, o), filters, team.filters)
-        exchanges = jnp.sum(links & ~jnp.eye(a, dtype=bool)[None], (0, 1)).astype(jnp.int32)
+        # links[r, i, j]: i heard j in round r; what each agent received over the rounds.
+        exchanges = jnp.sum(links & ~jnp.eye(a, dtype=bool)[None], (0, 2)).astype(jnp.int32)
         messages = num_rounds * _out_degree(graph)
         info = TeamInfo(infos, messages, messages * NUM_COEFFS, exchanges,
                         alive.astype(jnp.int32), jnp.zeros((a,), jnp.int32),

@@ -291,6 +291,16 @@ def test_likelihood_consensus_converges_to_the_centralized_posterior():
     _, info = jax.jit(scheme.step)(jax.random.key(0), team, dc.complete_graph(a), xy[0], y[0])
     assert float(info.consensus_error.max()) < 1e-5
     np.testing.assert_array_equal(info.floats, 1 * (a - 1) * dc.NUM_COEFFS)
+    np.testing.assert_array_equal(info.received, a - 1)
+
+
+def test_init_team_shared_seed():
+    sc = plume_scenario()
+    same = dc.init_team(jax.random.key(0), sc, 3, 16, 4, shared_seed=True)
+    own = dc.init_team(jax.random.key(0), sc, 3, 16, 4)
+    assert bool(jnp.all(same.belief.particles.x == same.belief.particles.x[0]))
+    assert not bool(jnp.all(own.belief.particles.x == own.belief.particles.x[0]))
+    assert same.log.capacity == 4 and same.belief.log_weights.shape == (3, 16)
 
 
 def test_gossip_and_metropolis_weights():
