@@ -107,15 +107,17 @@ def time_run(run, state, repeat=3):
 def step_costs(scenario) -> dict:
     figures = {}
     sizes = [5, 20, 100]
+    # Batches sized to what an agent can newly hold per step on this graph (itself + 4
+    # neighbours; + 4 two-hop neighbours when relaying), so the local work is O(degree).
     schemes = {
-        "sharing": dc.measurement_sharing(scenario),
-        "sharing_relay2": dc.measurement_sharing(scenario, max_hops=2),
+        "sharing": dc.measurement_sharing(scenario, max_batch=5),
+        "sharing_relay2": dc.measurement_sharing(scenario, max_hops=2, max_batch=9),
         "consensus_r10": dc.likelihood_consensus(scenario, num_rounds=10),
     }
     bar = tqdm(total=len(sizes) * (len(schemes) + 1) + 1, desc="team step cost")
     for a in sizes:
         xy, y = data(scenario, a, STEPS)
-        ring = dc.ring_graph(a, neighbours=2) if a > 5 else dc.ring_graph(a)
+        ring = dc.ring_graph(a, neighbours=2)  # degree 4 (complete at A = 5)
         for name, scheme in schemes.items():
             # Capacity: what an agent can hear per step (itself + 4 neighbours, relayed 2x).
             run, team0 = scan_run(scheme, lambda t, g=ring: g, a, NUM_PARTICLES, xy, y)
@@ -124,14 +126,15 @@ def step_costs(scenario) -> dict:
             figures[f"{name}_A{a}_ms_per_step"] = 1e3 * sec / STEPS
             figures[f"{name}_A{a}_messages_per_step"] = float(jnp.sum(infos.messages) / STEPS)
             figures[f"{name}_A{a}_floats_per_step"] = float(jnp.sum(infos.floats) / STEPS)
+            figures[f"{name}_A{a}_dropped"] = int(jnp.sum(infos.dropped))
             bar.update()
         run, state0 = centralized_run(scenario, NUM_PARTICLES, xy, y)
         sec, _ = time_run(run, state0)
         figures[f"centralized_A{a}_ms_per_step"] = 1e3 * sec / STEPS
         bar.update()
     xy, y = data(scenario, 5, STEPS)
-    run, team0 = scan_run(schemes["sharing"], lambda t: dc.complete_graph(5), 5, NUM_PARTICLES,
-                          xy, y)
+    run, team0 = scan_run(dc.measurement_sharing(scenario), lambda t: dc.complete_graph(5), 5,
+                          NUM_PARTICLES, xy, y)
     sec, _ = time_run(run, team0)
     figures["sharing_complete_A5_ms_per_step"] = 1e3 * sec / STEPS
     bar.update()
@@ -176,6 +179,35 @@ def faults(scenario, seeds=3, steps=40) -> dict:
             figures[f"faults_{sname}_{cname}_nan"] = nan
     bar.close()
     return figures
+
+
+def linear_gaussian_rounds(steps=5) -> dict:
+    """LC vs rounds where its quadratic basis is exact (Gaussian-linear in the log-rate):
+    the agents' mean error against the closed-form posterior, in posterior sd (ring of 6)."""
+    from infomarl.plumes import GaussianSensor, Scenario, SourcePrior
+    from tests.inference._models import LinearRatePlume
+
+    a, n = 6, 2000
+    sc = Scenario(LinearRatePlume(), GaussianSensor(sigma=0.5),
+                  SourcePrior(((0.0, 100.0), (0.0, 100.0)), log_rate_mean=0.5,
+                              log_rate_std=1.0))
+    rng = np.random.default_rng(0)
+    xy = np.stack([rng.uniform(0.5, 2.0, (steps, a)), rng.uniform(0, 100, (steps, a))],
+                  -1).astype(np.float32)
+    y = (xy[..., 0] * 1.3 + 0.5 * rng.standard_normal((steps, a))).astype(np.float32)
+    c, yy = xy[..., 0].ravel(), y.ravel()
+    precision = 1.0 + np.sum(c**2) / 0.25
+    mean, sd = (0.5 + np.sum(c * yy) / 0.25) / precision, precision**-0.5
+    curve = {}
+    for rounds in tqdm((1, 2, 5, 10, 30), desc="consensus rounds (linear-Gaussian)"):
+        scheme = dc.likelihood_consensus(sc, num_rounds=rounds)
+        run, team0 = scan_run(scheme, lambda t: dc.ring_graph(a), a, n, jnp.asarray(xy),
+                              jnp.asarray(y))
+        team, infos = run(team0, jax.random.key(3))
+        means = np.asarray(jax.vmap(ParticleBelief.mean)(team.filters.belief))[:, 2]
+        curve[rounds] = {"error_sd": float(np.mean(np.abs(means - mean)) / sd),
+                         "consensus_error": float(jnp.mean(infos.consensus_error))}
+    return curve
 
 
 def consensus_rounds(scenario, steps=30) -> tuple[dict, dict]:
@@ -263,29 +295,42 @@ def sharding() -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def plot(curve, ref, figures, path: Path) -> None:
+def plot(figures, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(10, 4))
-    rounds = sorted(curve)
-    ax0.loglog(rounds, [curve[r]["consensus_error"] for r in rounds], "o-",
-               label="consensus error (relative)")
-    ax0.loglog(rounds, [curve[r]["error_m"] for r in rounds], "s-",
-               label="|mean - centralized mean| (m)")
-    ax0.axhline(ref["sharing_complete_error_m"], color="gray", ls="--",
-                label="measurement sharing, complete graph (m)")
-    ax0.set_xlabel("gossip rounds per step")
-    ax0.set_title("Likelihood consensus, ring of 5")
-    ax0.legend(fontsize=8)
+    fig, (axl, ax0, ax1) = plt.subplots(1, 3, figsize=(15, 4))
+    lin = figures.get("consensus_rounds_linear_gaussian")
+    if lin:
+        rounds = sorted(lin)
+        axl.loglog(rounds, [lin[r]["consensus_error"] for r in rounds], "o-",
+                   label="consensus error (relative)")
+        axl.loglog(rounds, [lin[r]["error_sd"] for r in rounds], "s-",
+                   label="|mean - exact posterior mean| (sd)")
+        axl.set_xlabel("gossip rounds per step")
+        axl.set_title("Likelihood consensus, Gaussian-linear, ring of 6")
+        axl.legend(fontsize=8)
+    curve = figures.get("consensus_rounds_plume")
+    if curve:
+        rounds = sorted(curve)
+        ax0.loglog(rounds, [curve[r]["consensus_error"] for r in rounds], "o-",
+                   label="consensus error (relative)")
+        ax0.loglog(rounds, [curve[r]["error_m"] for r in rounds], "s-",
+                   label="|mean - centralized mean| (m)")
+        ax0.axhline(figures["sharing_complete_error_m"], color="gray", ls="--",
+                    label="measurement sharing, complete graph (m)")
+        ax0.set_xlabel("gossip rounds per step")
+        ax0.set_title("Likelihood consensus, plume, ring of 5")
+        ax0.legend(fontsize=8)
     sizes = [5, 20, 100]
-    for name in ("sharing", "sharing_relay2", "consensus_r10", "centralized"):
-        ax1.loglog(sizes, [figures[f"{name}_A{a}_ms_per_step"] for a in sizes], "o-",
-                   label=name)
-    ax1.loglog(sizes, [figures["sharing_A5_ms_per_step"] * a / 5 for a in sizes], "k:",
-               label="linear in A")
+    if "sharing_A5_ms_per_step" in figures:
+        for name in ("sharing", "sharing_relay2", "consensus_r10", "centralized"):
+            ax1.loglog(sizes, [figures[f"{name}_A{a}_ms_per_step"] for a in sizes], "o-",
+                       label=name)
+        ax1.loglog(sizes, [figures["sharing_A5_ms_per_step"] * a / 5 for a in sizes], "k:",
+                   label="linear in A")
     ax1.set_xlabel("agents A (1024 particles each)")
     ax1.set_ylabel("ms per team step")
     ax1.set_title("Cost per team step (ring, degree 4)")
@@ -296,17 +341,28 @@ def plot(curve, ref, figures, path: Path) -> None:
     plt.close(fig)
 
 
+PARTS = ("steps", "faults", "consensus", "cmc", "sharding")
+
+
 def main() -> None:
+    """Every part, or those named in ``INFOMARL_BENCH_PARTS`` (comma-separated)."""
+    parts = os.environ.get("INFOMARL_BENCH_PARTS", ",".join(PARTS)).split(",")
     scenario = default_scenario()
-    figures = {"steps": STEPS, "num_particles": NUM_PARTICLES}
-    figures.update(step_costs(scenario))
-    figures.update(faults(scenario))
-    curve, ref = consensus_rounds(scenario)
-    figures["consensus_rounds"] = curve
-    figures.update(ref)
-    figures.update(cmc(scenario))
-    figures.update(sharding())
-    plot(curve, ref, figures, OUT / "decentralized.png")
+    figures = {"steps": STEPS, "num_particles": NUM_PARTICLES, "parts": parts}
+    if "steps" in parts:
+        figures.update(step_costs(scenario))
+    if "faults" in parts:
+        figures.update(faults(scenario))
+    if "consensus" in parts:
+        figures["consensus_rounds_linear_gaussian"] = linear_gaussian_rounds()
+        curve, ref = consensus_rounds(scenario)
+        figures["consensus_rounds_plume"] = curve
+        figures.update(ref)
+    if "cmc" in parts:
+        figures.update(cmc(scenario))
+    if "sharding" in parts:
+        figures.update(sharding())
+    plot(figures, OUT / "decentralized.png")
     figures["figure"] = str(OUT / "decentralized.png")
     emit("decentralized", figures)
 

@@ -636,7 +636,10 @@ def likelihood_consensus(scenario: Scenario, *, num_rounds: int = 10, clip: floa
             return fit_log_likelihood(particles, log_w, ll, prior, clip=clip)
 
         alpha = jax.vmap(own_fit)(beliefs.particles, beliefs.log_weights, xy, y)
-        alpha = jnp.where(alive[:, None], alpha, 0.0)
+        # A failed fit (a degenerate cloud) contributes nothing rather than a NaN that the
+        # gossip would spread to everyone.
+        fitted = alive & jnp.all(jnp.isfinite(alpha), -1)
+        alpha = jnp.where(fitted[:, None], alpha, 0.0)
         round_keys = jax.random.split(key_comm, num_rounds)
         links = jax.vmap(lambda k: sample_links(k, graph, symmetric=True))(round_keys)
         mixed = gossip(alpha, jax.vmap(metropolis_weights)(links), mesh=mesh)
@@ -648,6 +651,7 @@ def likelihood_consensus(scenario: Scenario, *, num_rounds: int = 10, clip: floa
         others = jnp.where(alive[:, None], total - alpha, 0.0)
         prev = team.shared.coeffs
         new = prev + others
+        new = jnp.where(jnp.all(jnp.isfinite(new), -1, keepdims=True), new, prev)
         filters, infos = team_kernel(keys, team.filters, scenario, xy[:, None], y[:, None],
                                      alive[:, None], factor=(prev, new))
         filters = jax.tree.map(lambda n_, o: jnp.where(

@@ -312,7 +312,7 @@ def build_kernel(
         key_resample, key_move = jax.random.split(key)
         n = log_w.shape[0]
         idx = resampler(key_resample, jax.nn.softmax(log_w), n)
-        z = to_unconstrained(params, scenario.prior)[idx]
+        z = z0 = to_unconstrained(params, scenario.prior)[idx]
         dtype = z.dtype
         if num_mcmc_steps == 0:
             moved, _ = from_unconstrained(z, scenario.prior)
@@ -330,6 +330,10 @@ def build_kernel(
         else:
             z, acc = _hmc_moves(key_move, z, scenario, log, temper, bucket, cov, s,
                                 num_mcmc_steps, num_integration_steps, (factor_fn, coeffs))
+        # A non-finite proposal geometry (overflowing covariance) must not leak NaN particles:
+        # such chains stay where resampling put them.
+        z = jnp.where(jnp.all(jnp.isfinite(z), -1, keepdims=True), z, z0)
+        acc = jnp.where(jnp.isfinite(acc), acc, 0.0)
         acc = jnp.mean(acc)
         if adapt_step:
             log_step_scale = jnp.clip(log_step_scale + 0.5 * (acc - target_acceptance), -5, 3)
