@@ -1,6 +1,8 @@
 """Environments: the JAX functional multi-agent API, PlumeSearch, and PettingZoo adapters."""
 
 from infomarl.envs.base import Box, Discrete, MultiAgentEnv
+from infomarl.envs.matrix_game import MatrixGame
 from infomarl.envs.plume_search import MOVES, PlumeSearch, PlumeSearchState
 
-__all__ = ["MultiAgentEnv", "Box", "Discrete", "PlumeSearch", "PlumeSearchState", "MOVES"]
+__all__ = ["MultiAgentEnv", "Box", "Discrete", "PlumeSearch", "PlumeSearchState", "MOVES",
+           "MatrixGame"]

@@ -1,4 +1,4 @@
-"""PettingZoo adapters: any infomarl env as a ``ParallelEnv`` (numpy at the edge)."""
+"""PettingZoo adapters: our envs as ``ParallelEnv``s, and ``ParallelEnv``s as host-loop envs."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pettingzoo import ParallelEnv
 
 from infomarl.envs.base import Box, Discrete, MultiAgentEnv
 
-__all__ = ["to_pettingzoo", "JaxParallelEnv"]
+__all__ = ["to_pettingzoo", "JaxParallelEnv", "from_pettingzoo", "PettingZooEnv"]
 
 
 def _gym_space(space):
@@ -102,3 +102,98 @@ class JaxParallelEnv(ParallelEnv):
 def to_pettingzoo(env: MultiAgentEnv) -> JaxParallelEnv:
     """Wrap a JAX :class:`MultiAgentEnv` (e.g. ``PlumeSearch``) as a PettingZoo ``ParallelEnv``."""
     return JaxParallelEnv(env)
+
+
+def _our_space(space, what: str):
+    """A gymnasium ``Discrete`` / ``Box`` (uniform bounds) as ours; anything else raises."""
+    if isinstance(space, gymnasium.spaces.Discrete):
+        if int(space.start) != 0:
+            raise TypeError(f"unsupported {what}: Discrete with start={int(space.start)}")
+        return Discrete(int(space.n))
+    if isinstance(space, gymnasium.spaces.Box):
+        low, high = np.unique(space.low), np.unique(space.high)
+        if low.size != 1 or high.size != 1:
+            raise TypeError(f"unsupported {what}: a Box with per-dimension bounds")
+        return Box(float(low[0]), float(high[0]), tuple(int(s) for s in space.shape))
+    raise TypeError(f"unsupported {what} {type(space).__name__}; Discrete and Box are supported")
+
+
+class PettingZooEnv:
+    """A PettingZoo ``ParallelEnv`` as an env the learners train on through a host loop.
+
+    Not a JAX env: it holds the ``ParallelEnv``'s mutable state, so nothing of it is jitted
+    or vmapped; the learner jits its own action and update functions around it. All agents
+    must be present until the episode ends (an agent that leaves early keeps its last
+    observation and scores 0).
+
+    Attributes:
+        parallel_env: the wrapped env.
+        agents: ``possible_agents``, in order.
+    """
+
+    def __init__(self, parallel_env):
+        if not isinstance(parallel_env, ParallelEnv):
+            raise TypeError(f"`parallel_env` must be a pettingzoo ParallelEnv, got "
+                            f"{type(parallel_env).__name__}")
+        self.parallel_env = parallel_env
+        self.agents = tuple(parallel_env.possible_agents)
+        if not self.agents:
+            raise ValueError("`parallel_env` has no possible_agents")
+        self._observation_spaces = {a: _our_space(parallel_env.observation_space(a),
+                                                  f"observation space of {a!r}")
+                                    for a in self.agents}
+        self._action_spaces = {a: _our_space(parallel_env.action_space(a),
+                                             f"action space of {a!r}") for a in self.agents}
+        self._gym_action_spaces = {a: parallel_env.action_space(a) for a in self.agents}
+        self._last_obs = {}
+
+    @property
+    def num_agents(self) -> int:
+        return len(self.agents)
+
+    def observation_space(self, agent: str) -> Box:
+        """Our ``Box`` equivalent of the agent's observation space."""
+        return self._observation_spaces[agent]
+
+    def action_space(self, agent: str) -> Discrete | Box:
+        """Our ``Discrete`` / ``Box`` equivalent of the agent's action space."""
+        return self._action_spaces[agent]
+
+    def reset(self, seed: int | None = None) -> dict[str, np.ndarray]:
+        """Start an episode; observations float32, one per agent."""
+        obs, _ = self.parallel_env.reset(seed=seed)
+        self._last_obs = {a: np.asarray(obs[a], np.float32) for a in self.agents}
+        return dict(self._last_obs)
+
+    def step(self, actions: dict):
+        """One step: ``(obs, rewards, done, truncated)``.
+
+        ``done``: every agent terminated or truncated (or none is left); ``truncated``: the
+        episode ended by truncation only (a time limit: the learner bootstraps through it).
+        Actions are cast to the space's dtype; ``Box`` actions are clipped to its bounds.
+        """
+        live = list(self.parallel_env.agents)
+        out = {}
+        for a in live:
+            space = self._gym_action_spaces[a]
+            if isinstance(space, gymnasium.spaces.Box):
+                out[a] = np.clip(np.asarray(actions[a], space.dtype), space.low, space.high)
+            else:
+                out[a] = int(np.asarray(actions[a]))
+        obs, rewards, terminations, truncations, _ = self.parallel_env.step(out)
+        for a in self.agents:
+            if a in obs:
+                self._last_obs[a] = np.asarray(obs[a], np.float32)
+        rew = {a: float(rewards.get(a, 0.0)) for a in self.agents}
+        term = any(bool(terminations.get(a, False)) for a in live)
+        trunc = any(bool(truncations.get(a, False)) for a in live)
+        ended = all(bool(terminations.get(a, False)) or bool(truncations.get(a, False))
+                    for a in live)
+        done = ended or not self.parallel_env.agents
+        return dict(self._last_obs), rew, done, bool(done and trunc and not term)
+
+
+def from_pettingzoo(parallel_env) -> PettingZooEnv:
+    """Any PettingZoo ``ParallelEnv`` (e.g. ``mpe2.simple_spread_v3.parallel_env()``) as an
+    env our learners train on through a host loop (see :class:`PettingZooEnv`)."""
+    return PettingZooEnv(parallel_env)
