@@ -43,7 +43,57 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("--communication", default="full", help="full (default), range or none")
     loc.add_argument("--out", default="results", help="output folder (default results/)")
     loc.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    env_help = ("matrix:climbing|penalty|same, plume, jaxmarl:NAME (e.g. "
+                "jaxmarl:MPE_simple_spread_v3) or pettingzoo:MODULE (e.g. "
+                "pettingzoo:mpe2.simple_spread_v3)")
+    tr = sub.add_parser(
+        "train", help="train VM3-AC or its MASAC baseline on an env, over several seeds",
+        description="Trains with a progress bar; writes OUT/checkpoint.{eqx,json} (resumable "
+                    "state), OUT/policy.{eqx,json}, OUT/learning_curve.png and OUT/train.json.")
+    tr.add_argument("algorithm", choices=("vm3ac", "masac"), help="the learner")
+    tr.add_argument("--env", required=True, help=env_help)
+    tr.add_argument("--env-kwargs", default="{}", metavar="JSON",
+                    help="constructor arguments of the env, a JSON object")
+    tr.add_argument("--steps", type=int, default=10_000,
+                    help="environment steps per seed (default 10000)")
+    tr.add_argument("--seeds", type=int, default=3, help="seeds (default 3)")
+    tr.add_argument("--seed", type=int, default=0, help="base PRNG seed (default 0)")
+    tr.add_argument("--out", default="results", help="output folder (default results/)")
+    tr.add_argument("--resume", action="store_true", help="continue from OUT's checkpoint")
+    tr.add_argument("--checkpoint-every", type=int, default=10, metavar="CHUNKS",
+                    help="chunks between checkpoints (default 10)")
+    tr.add_argument("--learner-kwargs", default="{}", metavar="JSON",
+                    help="VM3ACConfig overrides, a JSON object (e.g. '{\"batch_size\": 64}')")
+    tr.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    ev = sub.add_parser(
+        "evaluate", help="evaluate a trained policy with decentralized execution",
+        description="Runs every seed's policy for EPISODES episodes; prints and writes "
+                    "OUT/evaluation.json (mean per-agent return with a 95%% interval).")
+    ev.add_argument("checkpoint", help="a train OUT folder, or its policy.json")
+    ev.add_argument("--env", required=True, help=env_help)
+    ev.add_argument("--env-kwargs", default="{}", metavar="JSON",
+                    help="constructor arguments of the env, a JSON object")
+    ev.add_argument("--episodes", type=int, default=100, help="episodes per seed (default 100)")
+    ev.add_argument("--mode", default="zero", choices=("zero", "shared", "sample"),
+                    help="latent at execution: z = 0 (default), a shared-seed sequence, or "
+                         "sampled (the training behaviour)")
+    ev.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    ev.add_argument("--out", default="results", help="output folder (default results/)")
     return parser
+
+
+def _json_object(parser, name, text):
+    import json
+
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        parser.error(f"{name} must be a JSON object: {err}")
+    if not isinstance(value, dict):
+        parser.error(f"{name} must be a JSON object, got {type(value).__name__}")
+    return value
 
 
 def _positive(parser, name, value):
@@ -108,6 +158,53 @@ def main(argv: list[str] | None = None) -> int:
             print(f"information gain, info / random: "
                   f"{summary['info_over_random_information_gain']:.2f}x")
         print(f"wrote {summary['figure']}")
+        return 0
+    if args.command == "train":
+        for name in ("--steps", "--seeds", "--checkpoint-every"):
+            _positive(parser, name, getattr(args, name.strip("-").replace("-", "_")))
+        from pathlib import Path
+
+        if Path(args.out).exists() and not Path(args.out).is_dir():
+            parser.error(f"--out {args.out!r} is an existing file, not a directory")
+        from infomarl.experiments.train import TrainRunConfig, run_train
+
+        run = TrainRunConfig(
+            algorithm=args.algorithm, env=args.env,
+            env_kwargs=_json_object(parser, "--env-kwargs", args.env_kwargs),
+            steps=args.steps, seeds=args.seeds, out=args.out, resume=args.resume,
+            checkpoint_every=args.checkpoint_every,
+            learner=_json_object(parser, "--learner-kwargs", args.learner_kwargs),
+            seed=args.seed, progress=not args.no_progress)
+        try:
+            summary = run_train(run)
+        except (ValueError, TypeError) as err:
+            parser.error(str(err))
+        finals = summary["final_mean_return_per_seed"]
+        shown = ", ".join("-" if f is None else f"{f:.3f}" for f in finals)
+        print(f"{summary['algorithm']} on {summary['env']}: {summary['env_steps_per_seed']} "
+              f"steps per seed, final mean per-agent return per seed [{shown}], "
+              f"{summary['seconds']:.1f} s")
+        print(f"wrote {summary['figure']} and {summary['checkpoint']}")
+        return 0
+    if args.command == "evaluate":
+        _positive(parser, "--episodes", args.episodes)
+        from infomarl.experiments.train import run_evaluate
+
+        try:
+            summary = run_evaluate(args.checkpoint, args.env, episodes=args.episodes,
+                                   out=args.out, mode=args.mode, seed=args.seed,
+                                   env_kwargs=_json_object(parser, "--env-kwargs",
+                                                           args.env_kwargs))
+        except (ValueError, TypeError) as err:
+            parser.error(str(err))
+        lo, hi = summary["ci95"]
+        interval = "n/a" if lo is None else f"[{lo:.3f}, {hi:.3f}]"
+        print(f"{summary['algorithm']} on {summary['env']} ({summary['mode']} latent): mean "
+              f"per-agent return {summary['mean_return']:.3f}, 95% interval {interval}, "
+              f"{summary['episodes']} episodes")
+        from pathlib import Path
+
+        print(f"wrote {Path(args.out) / 'evaluation.json'}")
         return 0
     parser.error(f"unknown command {args.command!r}")
     return 2

@@ -11,7 +11,7 @@ matplotlib.use("Agg")  # headless by default; a user's interactive backend is se
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["plot_filter_run", "plot_localization", "posterior_histogram2d"]
+__all__ = ["plot_filter_run", "plot_localization", "posterior_histogram2d", "plot_learning_curves"]
 
 
 def posterior_histogram2d(xy: np.ndarray, weights: np.ndarray, bounds: np.ndarray,
@@ -164,5 +164,44 @@ def plot_localization(path, *, bounds, runs: dict, track_policy: str, particles,
                title="cumulative information gain (log scale)")
     ax_cum.legend()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_learning_curves(path: str | Path, curves: dict, *, title: str = "",
+                         ylabel: str = "mean per-agent episode return") -> Path:
+    """Learning curves: the mean over seeds and the range (min to max) over seeds.
+
+    Args:
+        path: PNG file to write.
+        curves: ``{label: (steps[T], returns[S, T])}``; NaN entries (no episode ended in that
+            interval) are skipped.
+        title: figure title.
+        ylabel: y-axis label.
+
+    Returns:
+        the path written.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, (steps, returns) in curves.items():
+        steps = np.asarray(steps, float)
+        r = np.atleast_2d(np.asarray(returns, float))
+        ok = np.any(np.isfinite(r), axis=0)
+        if not ok.any():
+            continue
+        with np.errstate(all="ignore"):
+            mean = np.nanmean(r[:, ok], axis=0)
+            lo, hi = np.nanmin(r[:, ok], axis=0), np.nanmax(r[:, ok], axis=0)
+        line, = ax.plot(steps[ok], mean, label=f"{label} (mean of {r.shape[0]} seeds)")
+        ax.fill_between(steps[ok], lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set_xlabel("environment steps (per seed)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title + ("\n" if title else "") + "band: min-max over seeds", fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
