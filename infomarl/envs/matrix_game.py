@@ -74,6 +74,7 @@ class MatrixGame(MultiAgentEnv):
     game: str = eqx.field(static=True)
     action_mode: str = eqx.field(static=True)
     num_options: int = eqx.field(static=True)
+    optimal_value: float = eqx.field(static=True)
     payoff: Array
 
     def __init__(self, game: str = "climbing", *, k: float = -10.0, num_options: int = 3,
@@ -83,16 +84,12 @@ class MatrixGame(MultiAgentEnv):
         payoff = payoff_matrix(game, k=k, num_options=num_options)
         self.game, self.action_mode = game, action_mode
         self.num_options = int(payoff.shape[0])
+        self.optimal_value = float(payoff.max())  # the maximum payoff of the game
         self.payoff = jnp.asarray(payoff)
 
     @property
     def agents(self) -> tuple[str, ...]:
         return ("agent_0", "agent_1")
-
-    @property
-    def optimal_value(self) -> float:
-        """The maximum payoff of the game."""
-        return float(np.max(np.asarray(self.payoff)))
 
     def observation_space(self, agent: str) -> Box:
         self._check_agent(agent)

@@ -209,10 +209,7 @@ def run_train(run: TrainRunConfig) -> dict:
         _write_checkpoints(out, run, config, trainer.spec,
                            states[0]._replace(params=state), trainer.num_chunks, history)
     else:
-        init = jax.jit(jax.vmap(trainer.init))
-        chunk = jax.jit(jax.vmap(trainer.chunk))
-        state = init(keys)
-        if run.resume:
+        if run.resume:  # check the header before compiling anything
             ckpt, _ = checkpoint_paths(out)
             header = vm3ac.read_header(ckpt)
             expect = {"algorithm": run.algorithm, "env": run.env, "env_kwargs": run.env_kwargs,
@@ -225,11 +222,16 @@ def run_train(run: TrainRunConfig) -> dict:
             if _resumable(header.get("config", {})) != _resumable(config.to_dict()):
                 raise vm3ac.CheckpointError("checkpoint mismatch: the learner config differs "
                                             "(only total_steps may change on --resume)")
-            state, header = vm3ac.load_checkpoint(ckpt, state)
+            if int(header.get("chunks_done", 0)) > trainer.num_chunks:
+                raise ValueError(f"the checkpoint has {header['chunks_done']} chunks, more "
+                                 f"than the {trainer.num_chunks} of --steps {run.steps}")
+        init = jax.jit(jax.vmap(trainer.init))
+        chunk = jax.jit(jax.vmap(trainer.chunk))
+        if run.resume:
+            state, header = vm3ac.load_checkpoint(ckpt, jax.eval_shape(init, keys))
             start_chunk, history = int(header["chunks_done"]), list(header["history"])
-            if start_chunk > trainer.num_chunks:
-                raise ValueError(f"the checkpoint has {start_chunk} chunks, more than the "
-                                 f"{trainer.num_chunks} of --steps {run.steps}")
+        else:
+            state = init(keys)
         bar = tqdm(total=trainer.num_chunks * config.steps_per_chunk_total,
                    initial=start_chunk * config.steps_per_chunk_total, disable=not run.progress,
                    desc=run.algorithm, unit="step")
@@ -318,8 +320,9 @@ def run_evaluate(checkpoint, env_name: str, *, episodes: int = 100, out="results
         if a != b:
             raise vm3ac.CheckpointError(f"checkpoint mismatch: the policy was trained with "
                                         f"{name} = {a!r}, env {env_name!r} has {b!r}")
-    like = jax.vmap(lambda k: vm3ac.init_params(k, config, train_spec))(
-        jax.random.split(jax.random.key(0), seeds))
+    like = jax.eval_shape(lambda key: jax.vmap(
+        lambda k: vm3ac.init_params(k, config, train_spec))(jax.random.split(key, seeds)),
+        jax.random.key(0))
     params, _ = vm3ac.load_checkpoint(prefix, like)
     returns = []
     for s, k in enumerate(jax.random.split(jax.random.key(seed), seeds)):

@@ -1201,6 +1201,17 @@ def make_train(config: VM3ACConfig, env):
 EVAL_MODES = ("zero", "shared", "sample")
 
 
+def _choose(policy: Policy, mode: str, key_t, seed_key, t, obs_arr):
+    """The evaluation action of one step under ``mode`` (see :func:`evaluate`)."""
+    d = policy.latent_dim
+    if mode == "zero":
+        return act(policy, obs_arr, jnp.zeros(d))
+    if mode == "shared":
+        return act(policy, obs_arr, shared_latent(seed_key, t, d))
+    key_z, key_a = jax.random.split(key_t)
+    return act(policy, obs_arr, jax.random.normal(key_z, (d,)), key=key_a)
+
+
 def evaluate(key: PRNGKey, policy: Policy, env, num_episodes: int, *, mode: str = "zero",
              max_steps: int = 10_000) -> Array:
     """Per-agent returns of ``num_episodes`` episodes under decentralized execution.
@@ -1224,18 +1235,9 @@ def evaluate(key: PRNGKey, policy: Policy, env, num_episodes: int, *, mode: str 
     if isinstance(num_episodes, bool) or not isinstance(num_episodes, int) or num_episodes <= 0:
         raise ValueError(f"`num_episodes` must be a positive integer, got {num_episodes!r}")
     spec = env_spec(env)
-    d = policy.latent_dim
-
-    def choose(key_t, seed_key, t, obs_arr):
-        if mode == "zero":
-            return act(policy, obs_arr, jnp.zeros(d))
-        if mode == "shared":
-            return act(policy, obs_arr, shared_latent(seed_key, t, d))
-        key_z, key_a = jax.random.split(key_t)
-        return act(policy, obs_arr, jax.random.normal(key_z, (d,)), key=key_a)
 
     if isinstance(env, PettingZooEnv):
-        choose_jit = jax.jit(choose)
+        choose_jit = eqx.filter_jit(_choose)
         out = []
         for ep in range(num_episodes):
             key, key_seed, key_shared = jax.random.split(key, 3)
@@ -1243,13 +1245,25 @@ def evaluate(key: PRNGKey, policy: Policy, env, num_episodes: int, *, mode: str 
             total, done, t = 0.0, False, 0
             while not done and t < max_steps:
                 key, key_t = jax.random.split(key)
-                a = np.asarray(choose_jit(key_t, key_shared, t, _obs_array(spec, obs)))
+                a = np.asarray(choose_jit(policy, mode, key_t, key_shared, t,
+                                          _obs_array(spec, obs)))
                 obs, rewards, done, _ = env.step({ag: a[i] for i, ag in enumerate(spec.agents)})
                 total += float(np.mean([rewards[ag] for ag in spec.agents]))
                 t += 1
             out.append(total)
             del ep
         return jnp.asarray(out, jnp.float32)
+
+    return _evaluate_jax(jax.random.split(key, num_episodes), policy, env, spec, mode,
+                         int(max_steps))
+
+
+@eqx.filter_jit
+def _evaluate_jax(keys, policy: Policy, env, spec: EnvSpec, mode: str, max_steps: int):
+    """Episodes of a JAX env in parallel (one compilation per env, policy shape and mode)."""
+
+    def choose(key_t, seed_key, t, obs_arr):
+        return _choose(policy, mode, key_t, seed_key, t, obs_arr)
 
     def episode(key):
         key_reset, key_shared, key_loop = jax.random.split(key, 3)
@@ -1272,7 +1286,7 @@ def evaluate(key: PRNGKey, policy: Policy, env, num_episodes: int, *, mode: str 
                 jnp.zeros((), bool), key_loop)
         return jax.lax.while_loop(cond, body, init)[3]
 
-    return jax.jit(jax.vmap(episode))(jax.random.split(key, num_episodes))
+    return jax.vmap(episode)(keys)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1282,18 +1296,33 @@ class CheckpointError(ValueError):
     """A checkpoint is missing, corrupted, or does not match the run it is loaded into."""
 
 
+def _is_key(x) -> bool:
+    return (isinstance(x, jax.Array | jax.ShapeDtypeStruct)
+            and jnp.issubdtype(x.dtype, jax.dtypes.prng_key))
+
+
 def _keys_to_data(tree):
-    return jax.tree.map(lambda x: jax.random.key_data(x)
-                        if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype,
-                                                                       jax.dtypes.prng_key)
-                        else x, tree)
+    """Typed PRNG keys (arrays or ``ShapeDtypeStruct``s) -> their raw ``uint32`` data."""
+    def conv(x):
+        if not _is_key(x):
+            return x
+        if isinstance(x, jax.ShapeDtypeStruct):
+            return jax.eval_shape(jax.random.key_data, x)
+        return jax.random.key_data(x)
+
+    return jax.tree.map(conv, tree)
 
 
 def _data_to_keys(tree, like):
-    return jax.tree.map(lambda x, y: jax.random.wrap_key_data(x, impl=jax.random.key_impl(y))
-                        if isinstance(y, jax.Array) and jnp.issubdtype(y.dtype,
-                                                                       jax.dtypes.prng_key)
-                        else x, tree, like)
+    """Inverse of :func:`_keys_to_data`, following the key leaves of ``like``."""
+    def conv(x, y):
+        if not _is_key(y):
+            return x
+        if isinstance(y, jax.ShapeDtypeStruct):  # keys of this library: the default impl
+            return jax.random.wrap_key_data(x)
+        return jax.random.wrap_key_data(x, impl=jax.random.key_impl(y))
+
+    return jax.tree.map(conv, tree, like)
 
 
 def _atomic_write(path: Path, write) -> None:
@@ -1371,7 +1400,8 @@ def load_checkpoint(path, like, expect: dict | None = None):
 
     Args:
         path: the checkpoint's path (with or without suffix).
-        like: a pytree of the same structure, shapes and dtypes (e.g. a fresh ``init``).
+        like: a pytree of the same structure, shapes and dtypes: arrays or
+            ``jax.ShapeDtypeStruct``s (``jax.eval_shape`` of an ``init``: nothing is computed).
         expect: header entries that must match (e.g. ``{"algorithm": "vm3ac", ...}``).
 
     Returns:
