@@ -1,4 +1,4 @@
-"""Decision layers: information-driven motion heuristics (and, later, learners)."""
+"""Decision layers: information-driven motion heuristics and the VM3-AC / MASAC learner."""
 
 from infomarl.policies.heuristics import (
     Heuristic,
@@ -6,5 +6,16 @@ from infomarl.policies.heuristics import (
     info_gain_motion,
     random_motion,
 )
+from infomarl.policies.vm3ac import (
+    VM3ACConfig,
+    act,
+    evaluate,
+    make_train,
+    make_trainer,
+    masac_config,
+    shared_latent,
+)
 
-__all__ = ["Heuristic", "info_gain_motion", "cost_weight_motion", "random_motion"]
+__all__ = ["Heuristic", "info_gain_motion", "cost_weight_motion", "random_motion",
+           "VM3ACConfig", "masac_config", "make_train", "make_trainer", "act", "shared_latent",
+           "evaluate"]

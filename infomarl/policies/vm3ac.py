@@ -972,12 +972,12 @@ def _make_learn(config: VM3ACConfig, spec: EnvSpec, buffer):
             params, opt = args
             (params, opt), losses = jax.lax.scan(body, (params, opt),
                                                  jax.random.split(key, config.updates_per_step))
-            return params, opt, jax.tree.map(jnp.mean, losses)
+            return params, opt, jax.tree.map(lambda x: jnp.mean(x).astype(jnp.float32), losses)
 
         def skip(args):
             params, opt = args
             zeros = {k: jnp.zeros((), jnp.float32) for k in LOSS_NAMES}
-            zeros["alpha"] = jnp.exp(params.log_alpha)
+            zeros["alpha"] = jnp.exp(params.log_alpha).astype(jnp.float32)
             return params, opt, zeros
 
         ok = allowed & buffer.can_sample(buffer_state)
@@ -1028,6 +1028,7 @@ def make_trainer(config: VM3ACConfig, env) -> Trainer:
     learn = _make_learn(config, spec, buffer)
     e = config.num_envs
     start_iters = -(-config.learning_starts // e)
+    template = _item_template(spec)
 
     def init_learner(key):
         key_params, key_run = jax.random.split(key)
@@ -1045,7 +1046,8 @@ def make_trainer(config: VM3ACConfig, env) -> Trainer:
         if spec.world_state:
             item["state"] = jax.vmap(lambda o: _global_state(spec, o))(obs)
             item["next_state"] = jax.vmap(lambda o: _global_state(spec, o))(next_obs)
-        return item
+        # The buffer's dtypes (float32 / int32), also under JAX_ENABLE_X64.
+        return jax.tree.map(lambda x, t: jnp.asarray(x).astype(t.dtype), item, template)
 
     if host:
         return _host_trainer(config, env, spec, buffer, behaviour, learn, init_learner,
