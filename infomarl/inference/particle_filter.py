@@ -38,6 +38,7 @@ __all__ = [
     "run",
     "to_unconstrained",
     "prefix_buckets",
+    "move_batch_sizes",
     "from_unconstrained",
     "MOVE_METHODS",
 ]
@@ -132,6 +133,19 @@ def prefix_buckets(capacity: int) -> tuple[int, ...]:
     """
     sizes = {min(capacity, max(8, -(-capacity // d // 8) * 8)) for d in (16, 8, 4, 2)}
     return tuple(sorted(sizes | {capacity}))
+
+
+def move_batch_sizes(num_filters: int) -> tuple[int, ...]:
+    """Static batch sizes the team kernel runs resample-moves at: ``A/4, A/2, A`` for teams of
+    16 or more, else ``A``.
+
+    Filters that need a move are gathered first and only the smallest size that holds them is
+    computed (a ``lax.switch``), so the cost follows the number of filters that move rather
+    than the team size; small teams keep one branch (less to compile).
+    """
+    if num_filters < 16:
+        return (num_filters,)
+    return tuple(sorted({-(-num_filters // 4), -(-num_filters // 2), num_filters}))
 
 
 def _bucket_index(prefixes: tuple[int, ...], size: Array) -> Array:
@@ -447,11 +461,31 @@ def build_kernel(
 
                 # The factor is tempered with the batch: previous + lam * increment.
                 coeffs = prev_c + lam[:, None] * incr_c
-                params, acc, lss = jax.vmap(one)(key_move, c.params, log_w, logs, temper,
-                                                 c.log_step_scale, coeffs)
-                ll = jax.vmap(batch_ll, in_axes=(0, None, 0, 0, 0, 0))(params, scenario, xy, y,
-                                                                       valid, incr_c)
-                return params, ll, acc, lss
+
+                def move_some(size):
+                    """Moves for the ``size`` filters that need them first (compaction)."""
+                    def run(_):
+                        idx = jnp.argsort(~do_move, stable=True)[:size]
+                        take = lambda v: v[idx]
+                        params, acc, lss = jax.vmap(one)(
+                            key_move[idx], jax.tree.map(take, c.params), log_w[idx],
+                            jax.tree.map(take, logs), temper[idx], c.log_step_scale[idx],
+                            coeffs[idx])
+                        ll = jax.vmap(batch_ll, in_axes=(0, None, 0, 0, 0, 0))(
+                            params, scenario, xy[idx], y[idx], valid[idx], incr_c[idx])
+                        put = lambda full, part: full.at[idx].set(part)
+                        return (jax.tree.map(put, c.params, params), put(c.ll, ll),
+                                put(jnp.zeros((num_filters,), dtype), acc),
+                                put(c.log_step_scale, lss))
+
+                    return run
+
+                sizes = move_batch_sizes(num_filters)
+                if len(sizes) == 1:
+                    return move_some(num_filters)(None)
+                count = jnp.sum(do_move.astype(jnp.int32))
+                return jax.lax.switch(_bucket_index(sizes, count),
+                                      [move_some(k) for k in sizes], None)
 
             def skipped(_):
                 return c.params, c.ll, jnp.zeros((num_filters,), dtype), c.log_step_scale

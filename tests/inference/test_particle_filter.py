@@ -337,3 +337,33 @@ def test_team_kernel_equals_vmapped_kernel():
     np.testing.assert_array_equal(tinfo.num_stages, sinfo.num_stages)
     np.testing.assert_allclose(team.belief.array(), single.belief.array(), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(team.log_evidence, single.log_evidence, rtol=1e-5)
+
+
+def test_team_kernel_compacts_moves_without_changing_results():
+    """Teams of >= 16 run moves only for the filters that need them (a gather into the
+    smallest of A/4, A/2, A); each filter's result equals the uncompacted kernel's (two
+    teams of 8) up to float reassociation of the differently batched programs."""
+    from infomarl.inference import decentralized as dc
+
+    assert pf.move_batch_sizes(8) == (8,) and pf.move_batch_sizes(16) == (4, 8, 16)
+    scenario = plume_scenario()
+    a, steps = 16, 6
+    lanes = jnp.linspace(95.0, 35.0, a)
+    truth = SourceParams(30.0, 55.0, 0.5)
+    team = dc.init_team(jax.random.key(0), scenario, a, 128, steps)
+    halves = [jax.tree.map(lambda v, s=s: v[s], team) for s in (slice(0, 8), slice(8, 16))]
+    kernel = jax.jit(pf.build_team_kernel())
+    moved = 0
+    for t in range(steps):
+        xy = jnp.stack([lanes, jnp.full(a, 100.0 * (t + 0.5) / steps)], -1)
+        y = scenario.simulate(jax.random.key(50 + t), truth, xy)
+        keys = jax.random.split(jax.random.key(t), a)
+        team, info = kernel(keys, team, scenario, xy[:, None], y[:, None], jnp.ones((a, 1), bool))
+        moved += int(jnp.sum(info.num_moves > 0))
+        for h, s in enumerate((slice(0, 8), slice(8, 16))):
+            halves[h], _ = kernel(keys[s], halves[h], scenario, xy[s, None], y[s, None],
+                                  jnp.ones((8, 1), bool))
+    assert 0 < moved < a * steps  # some filters moved, not all: the compaction was exercised
+    both = jax.tree.map(lambda u, v: jnp.concatenate([u, v]), *halves)
+    for got, want in zip(jax.tree.leaves(team), jax.tree.leaves(both), strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
