@@ -546,8 +546,9 @@ def build_team_kernel(**options):
 
     Equivalent to ``jax.vmap(build_kernel(**options))`` but faster: the tempering loop and the
     resample-move branch are decided for the whole team (a move runs, batched, only when some
-    filter needs one), whereas under a plain ``vmap`` every stage computes the moves of every
-    filter. ``options`` are those of :func:`build_kernel`.
+    filter needs one, and in teams of 16 or more only for the filters that need it, see
+    :func:`move_batch_sizes`), whereas under a plain ``vmap`` every stage computes the moves
+    of every filter. ``options`` are those of :func:`build_kernel`.
     """
     return build_kernel(**options).team
 
