@@ -45,7 +45,7 @@ OUT = Path(os.environ.get("INFOMARL_BENCH_OUT", "results"))
 
 
 def survey(num_agents: int, num_steps: int) -> jax.Array:
-    """``[T, A, 2]`` crosswind sweeps on lanes between 35 and 95 m downwind... of x = 30."""
+    """``[T, A, 2]`` crosswind sweeps on lanes at x = 35..95 m (downwind of the source)."""
     lanes = jnp.linspace(95.0, 35.0, num_agents)
     ys = 100.0 * (jnp.arange(num_steps) + 0.5) / num_steps
     return jnp.stack([jnp.broadcast_to(lanes, (num_steps, num_agents)),
@@ -59,11 +59,14 @@ def data(scenario, num_agents, num_steps, seed=0):
     return xy, y
 
 
-def scan_run(scheme, graphs_fn, num_agents, num_particles, xy, y, seed=0):
-    """Jitted ``scan`` of the scheme over ``T`` steps; returns ``(run, team0)``."""
+def scan_run(scheme, graphs_fn, num_agents, num_particles, xy, y, seed=0, capacity=None):
+    """Jitted ``scan`` of the scheme over ``T`` steps; returns ``(run, team0)``.
+
+    ``capacity``: each agent's log (default ``T * A``, everything it could hear).
+    """
     steps = y.shape[0]
-    team0 = scheme.init(jax.random.key(seed), num_agents, num_particles,
-                        steps * min(num_agents, 5 + 1) if num_agents > 5 else steps * num_agents)
+    capacity = steps * num_agents if capacity is None else capacity
+    team0 = scheme.init(jax.random.key(seed), num_agents, num_particles, capacity)
 
     @jax.jit
     def run(team, key):
@@ -120,8 +123,8 @@ def step_costs(scenario) -> dict:
         ring = dc.ring_graph(a, neighbours=2)  # degree 4 (complete at A = 5)
         for name, scheme in schemes.items():
             # Capacity: what an agent can hear per step (itself + 4 neighbours, relayed 2x).
-            run, team0 = scan_run(scheme, lambda t, g=ring: g, a, NUM_PARTICLES, xy, y)
-            team0 = scheme.init(jax.random.key(0), a, NUM_PARTICLES, STEPS * min(a, 13))
+            run, team0 = scan_run(scheme, lambda t, g=ring: g, a, NUM_PARTICLES, xy, y,
+                                  capacity=STEPS * min(a, 13))
             sec, (_, infos) = time_run(run, team0)
             figures[f"{name}_A{a}_ms_per_step"] = 1e3 * sec / STEPS
             figures[f"{name}_A{a}_messages_per_step"] = float(jnp.sum(infos.messages) / STEPS)
@@ -277,8 +280,7 @@ for a in (20, 100):
     xy, y = data(sc, a, 10)
     ring = dc.ring_graph(a, neighbours=2)
     scheme = dc.measurement_sharing(sc)
-    run, team0 = scan_run(scheme, lambda t: ring, a, 1024, xy, y)
-    team0 = scheme.init(jax.random.key(0), a, 1024, 10 * 5)
+    run, team0 = scan_run(scheme, lambda t: ring, a, 1024, xy, y, capacity=10 * 5)
     one, _ = time_run(run, team0)
     sharded, _ = time_run(run, dc.shard_team(team0, dc.agent_mesh()))
     out[f"sharded_A{a}_1dev_ms_per_step"] = 1e3 * one / 10

@@ -435,11 +435,9 @@ def measurement_sharing(scenario: Scenario, *, max_hops: int = 1, window: int | 
         filters = jax.tree.map(lambda new, old: jnp.where(
             alive.reshape((-1,) + (1,) * (new.ndim - 1)), new, old), filters, team.filters)
         shared = SharingState(buf_xy, buf_y, time, known, newly, done_flat.reshape(a, w, a))
-        zeros = jnp.zeros((a,), jnp.int32)
         info = TeamInfo(infos, messages, messages * FLOATS_PER_MEASUREMENT,
                         jnp.sum(newly, (1, 2)).astype(jnp.int32),
-                        jnp.sum(valid, -1).astype(jnp.int32), dropped,
-                        jnp.zeros((a,), dtype) + zeros)
+                        jnp.sum(valid, -1).astype(jnp.int32), dropped, jnp.zeros((a,), dtype))
         return Team(filters, shared, t + 1), info
 
     return FusionScheme(init, step)
