@@ -302,6 +302,12 @@ def _check_step_inputs(team: Team, graph: CommGraph, scenario: Scenario, xy, y):
                              "was the team built for another scenario?")
 
 
+def _freeze_failed(alive: Array, new: FilterState, old: FilterState) -> FilterState:
+    """Keep the old filter of every failed agent (``alive[A]`` False)."""
+    return jax.tree.map(lambda n_, o: jnp.where(alive.reshape((-1,) + (1,) * (n_.ndim - 1)),
+                                                n_, o), new, old)
+
+
 def _team_keys(key: PRNGKey, num_agents: int):
     """``(key_comm, keys[A])``: communication randomness and one filter key per agent."""
     key_comm, key_filters = jax.random.split(key)
@@ -431,9 +437,7 @@ def measurement_sharing(scenario: Scenario, *, max_hops: int = 1, window: int | 
         rows = jnp.arange(a)[:, None]
         done_flat = done_flat.at[rows, order].set(done_flat[rows, order] | valid)
         filters, infos = team_kernel(keys, team.filters, scenario, sel_xy, sel_y, valid)
-        # A failed agent's filter is frozen.
-        filters = jax.tree.map(lambda new, old: jnp.where(
-            alive.reshape((-1,) + (1,) * (new.ndim - 1)), new, old), filters, team.filters)
+        filters = _freeze_failed(alive, filters, team.filters)
         shared = SharingState(buf_xy, buf_y, time, known, newly, done_flat.reshape(a, w, a))
         info = TeamInfo(infos, messages, messages * FLOATS_PER_MEASUREMENT,
                         jnp.sum(newly, (1, 2)).astype(jnp.int32),
@@ -652,8 +656,7 @@ def likelihood_consensus(scenario: Scenario, *, num_rounds: int = 10, clip: floa
         new = jnp.where(jnp.all(jnp.isfinite(new), -1, keepdims=True), new, prev)
         filters, infos = team_kernel(keys, team.filters, scenario, xy[:, None], y[:, None],
                                      alive[:, None], factor=(prev, new))
-        filters = jax.tree.map(lambda n_, o: jnp.where(
-            alive.reshape((-1,) + (1,) * (n_.ndim - 1)), n_, o), filters, team.filters)
+        filters = _freeze_failed(alive, filters, team.filters)
         # links[r, i, j]: i heard j in round r; what each agent received over the rounds.
         exchanges = jnp.sum(links & ~jnp.eye(a, dtype=bool)[None], (0, 2)).astype(jnp.int32)
         messages = num_rounds * _out_degree(graph)
