@@ -71,10 +71,10 @@ def _throughput(env, num_envs, steps=50) -> float:
 
 def _mpe2_throughput(steps=2000):
     try:
-        from mpe2 import simple_spread_v3
+        from mpe2 import simple_spread_v4
     except ImportError:
         return None
-    env = simple_spread_v3.parallel_env(N=5, max_cycles=steps + 1, continuous_actions=False)
+    env = simple_spread_v4.parallel_env(N=5, max_cycles=steps + 1, continuous_actions=False)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     start = time.perf_counter()

@@ -46,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     env_help = ("matrix:climbing|penalty|same, plume, jaxmarl:NAME (e.g. "
                 "jaxmarl:MPE_simple_spread_v3) or pettingzoo:MODULE (e.g. "
-                "pettingzoo:mpe2.simple_spread_v3)")
+                "pettingzoo:mpe2.simple_spread_v4)")
     tr = sub.add_parser(
         "train", help="train VM3-AC or its MASAC baseline on an env, over several seeds",
         description="Trains with a progress bar; writes OUT/checkpoint.{eqx,json} (resumable "

@@ -14,3 +14,36 @@ jax.config.update("jax_platforms", "cpu")
 def key():
     """A fixed typed PRNG key, ``jax.random.key(0)``."""
     return jax.random.key(0)
+
+
+# -- a skip for a missing module is a failure ---------------------------------------------------
+# Every optional dependency a test needs is installed by the `dev` extra, so a test skipped
+# because a module could not be imported (``pytest.importorskip``) means an upstream rename or
+# a broken install: report it as a failure, so CI goes red instead of quietly losing coverage.
+_MISSING = ("could not import", "No module named")
+
+
+def _skipped_for_missing_module(report) -> bool:
+    if not report.skipped:
+        return False
+    text = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+    return any(m in text for m in _MISSING)
+
+
+def _fail_missing(report) -> None:
+    if _skipped_for_missing_module(report):
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else report.longrepr
+        report.outcome = "failed"
+        report.longrepr = f"skipped for a missing module (a dev dependency?): {reason}"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    _fail_missing(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    outcome = yield
+    _fail_missing(outcome.get_result())

@@ -40,12 +40,10 @@ def test_train_on_mpe2_then_evaluate_on_jaxmarl(tmp_path, capfd):
     """MASAC through the host loop on mpe2 (from_pettingzoo); the policy evaluates on
     JaxMARL's MPE, which has the same spaces. (capfd: an imported library rebinds
     sys.stdout, which capsys would miss.)"""
-    pytest.importorskip("mpe2")
-    pytest.importorskip("jaxmarl")
     learner = ('{"steps_per_chunk": 10, "batch_size": 8, "buffer_size": 64, '
                '"learning_starts": 8, "hidden": [8]}')
     out = tmp_path / "run"
-    assert main(["train", "masac", "--env", "pettingzoo:mpe2.simple_spread_v3",
+    assert main(["train", "masac", "--env", "pettingzoo:mpe2.simple_spread_v4",
                  "--env-kwargs", '{"N": 3, "max_cycles": 5, "continuous_actions": true}',
                  "--steps", "20", "--seeds", "1", "--out", str(out), "--learner-kwargs",
                  learner, "--no-progress"]) == 0

@@ -194,6 +194,6 @@ class PettingZooEnv:
 
 
 def from_pettingzoo(parallel_env) -> PettingZooEnv:
-    """Any PettingZoo ``ParallelEnv`` (e.g. ``mpe2.simple_spread_v3.parallel_env()``) as an
+    """Any PettingZoo ``ParallelEnv`` (e.g. ``mpe2.simple_spread_v4.parallel_env()``) as an
     env our learners train on through a host loop (see :class:`PettingZooEnv`)."""
     return PettingZooEnv(parallel_env)

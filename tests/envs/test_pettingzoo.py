@@ -22,7 +22,8 @@ def test_round_trip_through_a_parallel_env():
 
 
 def test_mpe2_spaces_and_steps():
-    ss = pytest.importorskip("mpe2.simple_spread_v3")
+    from mpe2 import simple_spread_v4 as ss  # a dev dependency: never skipped
+
     env = from_pettingzoo(ss.parallel_env(N=2, max_cycles=3, continuous_actions=True))
     assert env.action_space("agent_0") == Box(0.0, 1.0, (5,))
     obs = env.reset(seed=1)

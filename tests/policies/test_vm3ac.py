@@ -453,7 +453,8 @@ def test_smoke_plume_search():
 
 
 def test_smoke_jaxmarl_mpe():
-    jaxmarl = pytest.importorskip("jaxmarl")
+    import jaxmarl
+
     env = jaxmarl.make("MPE_simple_spread_v3", action_type="Continuous", max_steps=5)
     spec = vm3ac.env_spec(env)
     assert (spec.num_agents, spec.obs_dim, spec.discrete, spec.low, spec.high) == (
