@@ -109,8 +109,8 @@ def main() -> None:
     # Poisson sensor: exact sum over counts (C chosen from the 1e-6 tail bound).
     poisson = Scenario(scenario.plume, PoissonSensor(dt=100.0), scenario.prior)
     res = info.expected_information_gain(key_eig, belief, poisson, candidates)
-    rate = float(info._max_rate(belief, poisson, candidates[:, None]))
-    num_counts = info._poisson_max_count(rate, info.POISSON_TAIL_EPS) + 1
+    rate = float(info.eig._max_rate(belief, poisson, candidates[:, None]))
+    num_counts = info.eig._poisson_max_count(rate, info.POISSON_TAIL_EPS) + 1
     num_counts = -(-num_counts // 8) * 8
     eig_p = jax.jit(lambda b, c: info.expected_information_gain(
         key_eig, b, poisson, c, max_count=num_counts - 1))

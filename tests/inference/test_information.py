@@ -215,8 +215,8 @@ def test_poisson_exact_matches_monte_carlo_and_tail_bound():
     assert np.all(np.abs(np.asarray(exact.eig - mc.eig)) < 4 * np.asarray(mc.stderr) + 1e-5)
     assert np.all(np.asarray(exact.tail_mass) <= info.POISSON_TAIL_EPS)
     # the automatic count bound: P(Y > C | max rate) <= eps (scipy's Poisson tail, float64)
-    rate = float(info._max_rate(belief, scenario, cands[:, None]))
-    c = info._poisson_max_count(rate, 1e-6)
+    rate = float(info.eig._max_rate(belief, scenario, cands[:, None]))
+    c = info.eig._poisson_max_count(rate, 1e-6)
     assert stats.poisson.sf(c, rate) <= 1e-6 < stats.poisson.sf(c - 1, rate)
     # under jit the count is static (max_count): a generous one gives the same value
     wide = jax.jit(lambda b: expected_information_gain(jax.random.key(1), b, scenario, cands,
@@ -265,8 +265,8 @@ def test_loglik_tables_match_the_sensors():
     ]
     for sensor, y in cases:
         y = jnp.asarray(y, jnp.float32)[None, :]
-        got = info._loglik(sensor, info._outcome_features(sensor, y),
-                           info._mean_features(sensor, mean))
+        got = info.eig._loglik(sensor, info.eig._outcome_features(sensor, y),
+                           info.eig._mean_features(sensor, mean))
         ref = np.asarray(sensor.log_likelihood(y, mean))
         got = np.asarray(got)
         impossible = np.isneginf(ref)
@@ -343,11 +343,11 @@ def test_eig_under_jit_and_no_recompile():
     eager = expected_information_gain(jax.random.key(0), belief, scenario, cands, 32)
     np.testing.assert_allclose(fn(jax.random.key(0), belief, cands).eig, eager.eig, rtol=1e-5)
     # the eager path compiles once per shape: new keys and weights reuse it
-    size = info._eig_mc._cache_size()
+    size = info.eig._eig_mc._cache_size()
     other = ParticleBelief(belief.particles,
                            belief.log_weights + jnp.linspace(0, 1, 256, dtype=jnp.float32))
     expected_information_gain(jax.random.key(1), other, scenario, cands * 2.0, 32)
-    assert info._eig_mc._cache_size() == size
+    assert info.eig._eig_mc._cache_size() == size
 
 
 # =============================================================================================

@@ -1,0 +1,188 @@
+"""Nested Monte Carlo EIG for any numpyro model, and the linear-Gaussian closed form."""
+
+from __future__ import annotations
+
+import math
+from functools import partial
+from types import MethodType
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpyro
+from jax.scipy.special import logsumexp
+from numpyro import handlers
+
+from infomarl._validation import as_float_array, check_finite, check_positive_int
+from infomarl.inference.information._samples import check_cov
+from infomarl.inference.information.eig import EIGResult
+from infomarl.types import Array, ArrayLike, PRNGKey
+
+__all__ = ["nmc_eig", "linear_gaussian_eig"]
+
+# Outer samples per vectorised block of nmc_eig.
+_NMC_CHUNK = 64
+
+
+def _latent_sites(model, design, observation_site: str) -> list[str]:
+    tr = handlers.trace(handlers.seed(model, rng_seed=0)).get_trace(design)
+    if observation_site not in tr or tr[observation_site]["type"] != "sample":
+        sites = [n for n, s in tr.items() if s["type"] == "sample"]
+        raise ValueError(f"`observation_site` {observation_site!r} is not a sample site of the "
+                         f"model (sample sites: {sites})")
+    if tr[observation_site]["is_observed"]:
+        raise ValueError(f"`observation_site` {observation_site!r} is observed when the model is "
+                         "called as model(design): it must be sampled (y=None)")
+    return [n for n, s in tr.items()
+            if s["type"] == "sample" and not s["is_observed"] and n != observation_site]
+
+
+def _obs_log_prob(model, design, latents: dict, y: Array, observation_site: str) -> Array:
+    """``log p(y | latents, design)`` of the observation site (summed over its elements)."""
+    conditioned = handlers.condition(handlers.substitute(model, data=latents),
+                                     data={observation_site: y})
+    tr = handlers.trace(handlers.seed(conditioned, rng_seed=0)).get_trace(design)
+    site = tr[observation_site]
+    lp = jnp.sum(site["fn"].log_prob(site["value"]))
+    return lp if site.get("scale") is None else site["scale"] * lp
+
+
+@partial(jax.jit, static_argnames=("func", "num_outer", "num_inner", "observation_site",
+                                   "latents"))
+def _nmc(key, owner, design, func, num_outer, num_inner, observation_site, latents):
+    model = owner if func is None else func if owner is None else partial(func, owner)
+    key_outer, key_inner = jax.random.split(key)
+    # Outer samples in equal chunks (the last padded, its extra terms dropped): one loop body,
+    # a bounded working set of chunk x num_inner inner draws.
+    chunk = min(num_outer, _NMC_CHUNK)
+    num_chunks = -(-num_outer // chunk)
+    sites = (*latents, observation_site)
+    outer = numpyro.infer.Predictive(model, num_samples=num_chunks * chunk,
+                                     return_sites=list(sites), parallel=True)(key_outer, design)
+    inner_keys = jax.random.split(key_inner, num_chunks * chunk)
+    prior = numpyro.infer.Predictive(model, num_samples=num_inner, return_sites=list(latents),
+                                     parallel=True)
+    log_prob = partial(_obs_log_prob, model, design, observation_site=observation_site)
+
+    def one(args):
+        k, sample = args
+        y = sample[observation_site]
+        theta = {n: sample[n] for n in latents}
+        inner = prior(k, design)
+        ll_outer = log_prob(theta, y)
+        ll_inner = jax.vmap(lambda t: log_prob(t, y))(inner)
+        return ll_outer - (logsumexp(ll_inner) - math.log(num_inner))
+
+    blocks = jax.tree.map(lambda a: a.reshape(num_chunks, chunk, *a.shape[1:]),
+                          (inner_keys, outer))
+    terms = jax.lax.map(jax.vmap(one), blocks).reshape(-1)[:num_outer]
+    eig = jnp.mean(terms)
+    stderr = jnp.std(terms, ddof=1) / math.sqrt(num_outer) if num_outer > 1 else jnp.inf
+    return EIGResult(eig, jnp.asarray(stderr, eig.dtype), jnp.zeros_like(eig))
+
+
+def nmc_eig(key: PRNGKey, model, design, num_outer: int, num_inner: int,
+            observation_site: str = "obs") -> EIGResult:
+    """Nested Monte Carlo EIG (nats) of a design, for any numpyro model.
+
+    ``EIG ~ 1/N sum_n [log p(y_n | theta_n, d) - log (1/M) sum_m p(y_n | theta_nm, d)]`` with
+    ``(theta_n, y_n)`` drawn from the prior predictive and ``M`` fresh prior draws
+    ``theta_nm`` per outer sample (Rainforth et al. 2018, "On nesting Monte Carlo
+    estimators"). Sampling uses ``numpyro.infer.Predictive``; the likelihood of the observation
+    site is read from the model with ``numpyro.handlers`` (``substitute`` the latents,
+    ``condition`` the observation, ``trace``), so masks and scales in the model apply.
+
+    Bias: the inner log-mean is biased low by Jensen's inequality, so the estimate is biased
+    *high*, by ``E_y[Var_theta p(y | theta) / (2 M p(y)^2)] + O(1/M^2)``, i.e. ``O(1/M)``; the
+    returned ``stderr`` (of the outer average, ``O(1/sqrt(N))``) does not include it. Balance
+    the two with ``M`` of order ``sqrt(N)`` or more; for an unbiased estimate of a particle
+    belief's EIG use :func:`expected_information_gain`.
+
+    Args:
+        key: PRNG key.
+        model: a numpyro model function called as ``model(design)``: it samples the latent
+            sites from their prior and the observation site (``y=None`` by default), e.g.
+            ``scenario.numpyro_model`` with ``design = xy [K, 2]``. A module-level function,
+            a ``functools.partial`` of hashable arguments, or a method of an equinox Module;
+            each distinct one is compiled once.
+        design: the design, passed to ``model`` as its first argument (array or pytree).
+        num_outer: ``N``, outer prior-predictive samples (> 0).
+        num_inner: ``M``, inner prior samples per outer sample (> 0).
+        observation_site: name of the observed sample site.
+
+    Returns:
+        An :class:`EIGResult` of scalars ``(eig, stderr, 0)``.
+    """
+    num_outer = check_positive_int("num_outer", num_outer)
+    num_inner = check_positive_int("num_inner", num_inner)
+    if not callable(model):
+        raise TypeError(f"`model` must be a numpyro model function, got {type(model).__name__}")
+    if not isinstance(observation_site, str):
+        raise TypeError(f"`observation_site` must be a site name, got {observation_site!r}")
+    # An equinox Module (including a bound method such as ``scenario.numpyro_model``) is traced
+    # as a pytree, its static structure keying the compilation cache; a method of one is split
+    # into the module and its plain function; anything else must be hashable (static).
+    if isinstance(model, eqx.Module):
+        owner, func = model, None
+    elif isinstance(model, MethodType) and isinstance(model.__self__, eqx.Module):
+        owner, func = model.__self__, model.__func__
+    else:
+        owner, func = None, model
+        try:
+            hash(func)
+        except TypeError as err:
+            raise TypeError("`model` must be hashable: a function, a functools.partial of "
+                            "hashable arguments, or an equinox Module or method of one") from err
+    latents = tuple(_latent_sites(model, design, observation_site))
+    return _nmc(key, owner, design, func, num_outer, num_inner, observation_site, latents)
+
+
+def linear_gaussian_eig(prior_cov: ArrayLike, design: ArrayLike, noise_cov: ArrayLike) -> Array:
+    """EIG (nats) of ``y = D theta + eps``, ``theta ~ N(., prior_cov)``, ``eps ~ N(0, noise_cov)``.
+
+    ``0.5 log det(I + noise_cov^-1 D prior_cov D^T)``, computed as
+    ``0.5 [log det(noise_cov + D prior_cov D^T) - log det(noise_cov)]`` with Cholesky factors.
+
+    Args:
+        prior_cov: prior covariance ``[P, P]``.
+        design: design matrix ``[K, P]`` (a single row ``[P]`` is ``[1, P]``); leading batch
+            axes ``[..., K, P]`` give a batch of EIGs.
+        noise_cov: noise covariance: a scalar variance (``sigma^2 I``), variances ``[K]``, or a
+            matrix ``[K, K]``.
+
+    Returns:
+        The EIG, shape ``design.shape[:-2]``.
+
+    Example:
+        >>> import jax.numpy as jnp
+        >>> round(float(linear_gaussian_eig(jnp.eye(1), jnp.ones((1, 1)), 1.0)), 6)  # 0.5 log 2
+        0.346574
+    """
+    prior_cov = check_cov("prior_cov", prior_cov)
+    design = as_float_array("design", design)
+    if jnp.ndim(design) == 1:
+        design = design[None, :]
+    if jnp.ndim(design) < 2 or design.shape[-1] != prior_cov.shape[-1] or design.shape[-2] == 0:
+        raise ValueError(f"`design` must be [K, {prior_cov.shape[-1]}] (rows matching "
+                         f"`prior_cov`), got shape {jnp.shape(design)}")
+    check_finite("design", design)
+    num_rows = design.shape[-2]
+    noise = as_float_array("noise_cov", noise_cov)
+    if jnp.ndim(noise) == 0:
+        noise = noise * jnp.eye(num_rows, dtype=noise.dtype)
+    elif jnp.ndim(noise) == 1:
+        if noise.shape[0] != num_rows:
+            raise ValueError(f"`noise_cov` variances must have shape [{num_rows}], got "
+                             f"{noise.shape}")
+        noise = jnp.diag(noise)
+    if noise.shape[-2:] != (num_rows, num_rows):
+        raise ValueError(f"`noise_cov` must be a scalar, [{num_rows}] or [{num_rows}, "
+                         f"{num_rows}], got shape {jnp.shape(noise_cov)}")
+    noise = check_cov("noise_cov", noise)
+    total = noise + design @ prior_cov @ jnp.swapaxes(design, -1, -2)
+
+    def log_det(a):
+        return 2.0 * jnp.sum(jnp.log(jnp.diagonal(jnp.linalg.cholesky(a), axis1=-2, axis2=-1)),
+                             -1)
+
+    return 0.5 * (log_det(total) - log_det(noise))
