@@ -6,6 +6,9 @@ docs_dir: docs
 strict: true
 exclude_docs: |
   /_griffe/
+  /_hooks/
+hooks:
+  - docs/_hooks/notebook_links.py
 
 theme:
   name: material
@@ -74,6 +77,7 @@ nav:
   - Tutorials:
       - Quickstart: tutorials/01_quickstart.ipynb
       - Decentralized inference: tutorials/02_decentralized.ipynb
+      - Plume models and sensors: tutorials/03_plume_models_and_sensors.ipynb
   - Benchmarks: benchmarks.md
   - API reference:
       - reference/index.md
