@@ -109,6 +109,15 @@ def _lumped_poisson(mu: np.ndarray, num_hits: int) -> np.ndarray:
     return np.stack(pmf + [last])
 
 
+def _poisson_max_count(rate: float, tail_eps: float) -> int:
+    """Smallest ``C`` with ``P(Y > C) <= tail_eps`` for ``Y ~ Poisson(rate)`` (float64)."""
+    if not rate > 0:
+        return 0
+    hi = int(math.ceil(rate + 12.0 * math.sqrt(rate) + 40.0))
+    upper = 1.0 - np.cumsum(_lumped_poisson(rate, hi + 2)[:-1])  # P(Y > c), c = 0 .. hi
+    return int(np.argmax(upper <= tail_eps))
+
+
 def _ball_volume(r: np.ndarray, dims: int) -> np.ndarray:
     return math.pi ** (dims / 2) * r**dims / math.gamma(dims / 2 + 1)
 
@@ -130,9 +139,11 @@ class HitModel(eqx.Module):
     on a grid of cells ``spacing`` metres wide).
 
     Attributes:
-        log_table: ``[H, (2N-1)^d]`` ``log P(h | offset)``; offset ``o = s - c`` sits at index
-            ``o + N - 1``; ``-inf`` at offset 0 (the agent's own cell).
-        cond_entropy: ``[(2N-1)^d]`` entropy (nats) of the outcome given the offset (0 at
+        log_table: ``[H, (2N+1)^d]`` ``log P(h | offset)``; offset ``o = s - c`` sits at index
+            ``o + N`` (offsets beyond ``+-(N-1)``, a one-cell pad, are never used by an agent
+            on the grid); ``-inf`` at offset 0 (the agent's own cell).
+        prob_table: ``exp(log_table)``.
+        cond_entropy: ``[(2N+1)^d]`` entropy (nats) of the outcome given the offset (0 at
             offset 0, where the outcome "found" is certain).
         initial_hit_probs: ``[H]`` distribution of the initial hit (0 for ``h = 0``).
         grid_size: ``N`` (odd, static).
@@ -141,6 +152,7 @@ class HitModel(eqx.Module):
     """
 
     log_table: Array
+    prob_table: Array
     cond_entropy: Array
     initial_hit_probs: Array
     grid_size: int = eqx.field(static=True)
@@ -203,7 +215,7 @@ class HitModel(eqx.Module):
                 raise ValueError(f"`grid_size` must be odd and >= 3 (the agent starts in the "
                                  f"centre cell), got {grid_size}")
         n = grid_size
-        mu = otto_mean_hits(dims, lam, rate, _distances(2 * n - 1, dims, n - 1))
+        mu = otto_mean_hits(dims, lam, rate, _distances(2 * n + 1, dims, n))
         table = _lumped_poisson(mu, num_hits)
         return cls._from_table(table, init, n, dims)
 
@@ -237,14 +249,13 @@ class HitModel(eqx.Module):
         if not (np.isfinite(spacing) and spacing > 0):
             raise ValueError(f"`spacing` must be finite and > 0, got {spacing!r}")
         lr = float(scenario.prior.log_rate_mean) if log_rate is None else float(log_rate)
-        ax = (np.arange(2 * n - 1) - (n - 1)) * float(spacing)
-        offsets = np.stack(np.meshgrid(ax, ax, indexing="ij"), -1)  # [2N-1, 2N-1, 2]
+        ax = (np.arange(2 * n + 1) - n) * float(spacing)
+        offsets = np.stack(np.meshgrid(ax, ax, indexing="ij"), -1)  # [2N+1, 2N+1, 2]
         src = SourceParams(jnp.zeros(()), jnp.zeros(()), jnp.asarray(lr))
         rate = np.asarray(scenario.sensor.rate(scenario.plume.mean(src, jnp.asarray(-offsets))),
                           np.float64)
         if num_hits is None:
-            mu1 = float(max(rate[n - 2, n - 1], rate[n, n - 1], rate[n - 1, n - 2],
-                            rate[n - 1, n]))
+            mu1 = float(max(rate[n - 1, n], rate[n + 1, n], rate[n, n - 1], rate[n, n + 1]))
             num_hits = 2
             while _lumped_poisson(mu1, num_hits + 1)[-1] >= 1e-3 and num_hits < 64:
                 num_hits += 1
@@ -253,8 +264,8 @@ class HitModel(eqx.Module):
             if num_hits < 2:
                 raise ValueError(f"`num_hits` must be >= 2, got {num_hits}")
         table = _lumped_poisson(rate, num_hits)
-        init = table[:, :, :].reshape(num_hits, -1)[:, np.arange((2 * n - 1) ** 2)
-                                                    != (2 * n - 1) ** 2 // 2].sum(-1)
+        inner = table[:, 1:-1, 1:-1].reshape(num_hits, -1)
+        init = inner[:, np.arange(inner.shape[1]) != inner.shape[1] // 2].sum(-1)
         init[0] = 0.0
         if init.sum() <= 0:
             raise ValueError("the scenario gives no hit anywhere on the grid; enlarge "
@@ -263,15 +274,17 @@ class HitModel(eqx.Module):
 
     @classmethod
     def _from_table(cls, table: np.ndarray, init: np.ndarray, n: int, dims: int) -> HitModel:
-        centre = (n - 1,) * dims
+        centre = (n,) * dims
         with np.errstate(divide="ignore"):
             log_table = np.log(table)
         log_table[(slice(None),) + centre] = -np.inf
+        table = np.exp(log_table)
         cond = -np.sum(np.where(table > 0, table * np.log(np.where(table > 0, table, 1.0)),
                                 0.0), 0)
         cond[centre] = 0.0
         dt = _float()
-        return cls(jnp.asarray(log_table, dt), jnp.asarray(cond, dt), jnp.asarray(init, dt),
+        return cls(jnp.asarray(log_table, dt), jnp.asarray(table, dt), jnp.asarray(cond, dt),
+                   jnp.asarray(init, dt),
                    int(n), int(table.shape[0]), int(dims))
 
     # -- per-cell views -----------------------------------------------------------------------
@@ -285,12 +298,24 @@ class HitModel(eqx.Module):
         """The centre cell ``(N // 2,) * d``."""
         return (self.grid_size // 2,) * self.dims
 
-    def _slice(self, table: Array, cell: Array) -> Array:
+    def _slice(self, table: Array, cell: Array, pad: int = 0) -> Array:
         n = self.grid_size
-        start = [n - 1 - cell[i] for i in range(self.dims)]
+        start = [n - cell[i] - pad for i in range(self.dims)]
         lead = table.shape[:table.ndim - self.dims]
         return jax.lax.dynamic_slice(table, [0] * len(lead) + start,
-                                     lead + (n,) * self.dims)
+                                     lead + (n + 2 * pad,) * self.dims)
+
+    def windows(self, cell: ArrayLike) -> tuple[Array, Array, Array]:
+        """The tables around ``cell`` padded by one cell: ``(log P, P, cond_entropy)``,
+        ``[H, N+2, ...]`` / ``[N+2, ...]``. The view of a neighbour ``cell + delta``
+        (``delta`` a move) is the static slice starting at ``1 - delta`` of size ``N``."""
+        cell = jnp.asarray(cell, jnp.int32)
+        return (self._slice(self.log_table, cell, 1), self._slice(self.prob_table, cell, 1),
+                self._slice(self.cond_entropy, cell, 1))
+
+    def hit_likelihood(self, cell: ArrayLike) -> Array:
+        """``P(h | source in s, agent in cell)``: ``[H, N, ..., N]`` (0 at ``cell``)."""
+        return self._slice(self.prob_table, jnp.asarray(cell, jnp.int32))
 
     def hit_log_likelihood(self, cell: ArrayLike) -> Array:
         """``log P(h | source in s, agent in cell)``: ``[H, N, ..., N]`` (``-inf`` at ``cell``).
@@ -307,7 +332,7 @@ class HitModel(eqx.Module):
     def sample_hit(self, key: PRNGKey, source: ArrayLike, cell: ArrayLike) -> Array:
         """A hit ``h ~ P(h | source - cell)`` (int32; meaningless when ``cell == source``)."""
         source, cell = jnp.asarray(source, jnp.int32), jnp.asarray(cell, jnp.int32)
-        idx = tuple(source - cell + self.grid_size - 1)
+        idx = tuple(source - cell + self.grid_size)
         logits = self.log_table[(slice(None),) + idx]
         logits = jnp.where(jnp.all(source == cell), 0.0, logits)
         return jax.random.categorical(key, logits).astype(jnp.int32)
@@ -493,10 +518,17 @@ class GridBelief(eqx.Module):
         return 1.0 / jnp.sum(self.probs() ** 2)
 
     def sample_indices(self, key: PRNGKey, num_samples: int) -> Array:
-        """``num_samples`` flat atom indices drawn from the belief, int32 ``[n]``."""
+        """``num_samples`` flat atom indices drawn from the belief, int32 ``[n]``.
+
+        Inverse-CDF sampling: one uniform per draw (``O(M + n log M)``).
+        """
         num_samples = check_positive_int("num_samples", num_samples)
-        flat = _normalize(self.log_probs).reshape(-1)
-        return jax.random.categorical(key, flat, shape=(num_samples,)).astype(jnp.int32)
+        w = jnp.exp(_normalize(self.log_probs).reshape(-1))
+        cdf = jnp.cumsum(w)
+        u = jax.random.uniform(key, (num_samples,), cdf.dtype) * cdf[-1]
+        last = w.shape[0] - 1 - jnp.argmax(w[::-1] > 0)  # never a trailing zero-mass atom
+        idx = jnp.minimum(jnp.searchsorted(cdf, u, side="right"), last)
+        return idx.astype(jnp.int32)
 
     def sample(self, key: PRNGKey, num_samples: int) -> Array:
         """``num_samples`` atoms drawn from the belief: ``[n, D]`` (rows as :meth:`atoms`)."""
@@ -632,7 +664,7 @@ class GridBelief(eqx.Module):
         cells = jnp.asarray(cells, jnp.int32)
         q = p
         for k in range(cells.shape[0]):
-            lik = jnp.exp(model.hit_log_likelihood(cells[k]))  # [H, *shape]
+            lik = model.hit_likelihood(cells[k])  # [H, *shape]
             found = jnp.zeros(model.shape, p.dtype).at[tuple(cells[k])].set(1.0)
             lik = jnp.concatenate([lik, found[None]], 0)
             q = q[..., None, *([slice(None)] * self.dims)] * lik
@@ -754,11 +786,15 @@ class GridBelief(eqx.Module):
             if max_count is None:
                 if not is_concrete(self.log_probs, sets, scenario):
                     raise ValueError("`max_count` must be given for a PoissonSensor under jit")
-                from infomarl.inference.information import _poisson_max_count
                 rate = sensor.rate(self._scenario_means(scenario, sets.reshape(-1, 2)))
                 live = jnp.isfinite(self.log_probs)
                 rmax = float(jnp.max(jnp.where(live, rate, 0.0)))
+                if not 0.0 < float(tail_eps) < 1.0:
+                    raise ValueError(f"`tail_eps` must be in (0, 1), got {tail_eps!r}")
                 max_count = _poisson_max_count(rmax, float(tail_eps))
+            elif isinstance(max_count, bool) or not isinstance(max_count, int | np.integer) \
+                    or max_count < 0:
+                raise ValueError(f"`max_count` must be a non-negative int, got {max_count!r}")
             num_values = int(max_count) + 1
         else:
             return expected_information_gain(key, self.to_particles(), scenario, candidates,
