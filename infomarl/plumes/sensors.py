@@ -3,10 +3,28 @@
 Each sensor is an ``equinox.Module`` whose :meth:`distribution` returns a numpyro
 distribution; ``log_likelihood``, ``sample`` and ``Scenario.numpyro_model`` all use it, so the
 filter, NUTS and the EIG estimators share one definition of the measurement model.
+
+Each sensor also answers what the expected-information-gain estimators
+(:func:`infomarl.inference.expected_information_gain`) need of it, so a new sensor is added
+here and nowhere else:
+
+* ``outcome_support(max_mean, tail_eps)``: the number ``V`` of outcomes ``0..V-1`` an exact
+  sum runs over (discrete sensors), ``None`` for continuous ones;
+* ``noise_table(mean)`` / ``outcome_table(y)``: the factors of ``log p(y | mean)`` that depend
+  on the mean only (noise scale, log rate, ...) and on the outcome only (``log y!``, ...), so
+  the EIG computes them once per (candidate, particle) and once per outcome;
+* ``grid_log_likelihood(outcomes, noise)``: ``log p(y | mean)`` from the two tables broadcast
+  against each other (a grid of outcomes by particles), a few multiply-adds without ``where``
+  selects (which stop XLA's CPU backend from vectorising the inner loop); an impossible
+  outcome scores a finite ``<= -1e30`` instead of ``-inf``, so ``exp`` of it is exactly 0 and
+  ``0 * log p`` stays 0;
+* ``log_likelihood_bound(outcomes, noise)``: ``(a, b)`` with ``log p(y | mean) <= a(mean) +
+  b(y)``, which lets the EIG stabilise a log-sum-exp in one pass.
 """
 
 from __future__ import annotations
 
+import math
 from typing import ClassVar
 
 import jax
@@ -22,9 +40,32 @@ from infomarl.types import Array, ArrayLike
 __all__ = ["GaussianSensor", "LogNormalSensor", "PoissonSensor", "ThresholdSensor"]
 
 
+_LOG_2PI = math.log(2.0 * math.pi)
+# The finite score of an impossible outcome in ``grid_log_likelihood``: exp of it is exactly 0.
+_IMPOSSIBLE = -1e30
+
+
 def _check_param(name: str, value, *, allow_zero: bool = False) -> None:
     if is_concrete(value):
         check_positive(name, value, allow_zero=allow_zero)
+
+
+def _safe_log(p: Array) -> Array:
+    """``log p`` floored at ``_IMPOSSIBLE`` (``log 0`` is finite), without a ``where``."""
+    return jnp.maximum(jnp.log(jnp.maximum(p, 0.0)), _IMPOSSIBLE)
+
+
+def _poisson_max_count(rate: float, tail_eps: float) -> int:
+    """Smallest ``C`` with ``P(Y > C) <= tail_eps`` for ``Y ~ Poisson(rate)`` (float64)."""
+    if not rate > 0:
+        return 0
+    hi = int(math.ceil(rate + 12.0 * math.sqrt(rate) + 40.0))
+    ks = np.arange(hi + 1, dtype=np.float64)
+    log_fact = np.concatenate([[0.0], np.cumsum(np.log(np.arange(1, hi + 1, dtype=np.float64)))])
+    pmf = np.exp(ks * math.log(rate) - rate - log_fact)
+    upper = np.cumsum(pmf[::-1])[::-1]  # upper[c] = P(Y >= c), up to a negligible tail past hi
+    above = np.append(upper[1:], 0.0)  # above[c] = P(Y > c)
+    return int(np.argmax(above <= tail_eps))
 
 
 class _Poisson(dist.Poisson):
@@ -90,6 +131,30 @@ class GaussianSensor(AbstractSensor):
     def check_measurement(self, y: ArrayLike, name: str = "y") -> None:
         check_finite(name, y)
 
+    def outcome_support(self, max_mean: float | None = None, tail_eps: float = 1e-6) -> None:
+        """``None``: the outcomes are continuous (the EIG uses Monte Carlo)."""
+        return None
+
+    def noise_table(self, mean: ArrayLike) -> tuple[Array, Array, Array]:
+        """``(mean, 1 / std, -log std - log(2 pi) / 2)``, elementwise in ``mean``."""
+        mean = jnp.asarray(mean)
+        std = self.std(mean)
+        return mean, 1.0 / std, -jnp.log(std) - 0.5 * _LOG_2PI
+
+    def outcome_table(self, y: ArrayLike) -> tuple[Array]:
+        """``(y,)``."""
+        return (jnp.asarray(y),)
+
+    def grid_log_likelihood(self, outcomes: tuple, noise: tuple) -> Array:
+        """``log p(y | mean) = const - z^2 / 2``, ``z = (y - mean) / std``, broadcast."""
+        mean, inv_std, const = noise
+        z = (outcomes[0] - mean) * inv_std
+        return const - 0.5 * z * z
+
+    def log_likelihood_bound(self, outcomes: tuple, noise: tuple) -> tuple[Array, float]:
+        """``log p(y | mean) <= -log std(mean) - log(2 pi) / 2``."""
+        return noise[2], 0.0
+
 
 class LogNormalSensor(AbstractSensor):
     """Multiplicative (log-normal) noise around the signal plus a floor.
@@ -118,6 +183,28 @@ class LogNormalSensor(AbstractSensor):
             raise ValueError(
                 f"`{name}` must be strictly positive for a LogNormalSensor, got {np.asarray(y)!r}"
             )
+
+    def outcome_support(self, max_mean: float | None = None, tail_eps: float = 1e-6) -> None:
+        """``None``: the outcomes are continuous (the EIG uses Monte Carlo)."""
+        return None
+
+    def noise_table(self, mean: ArrayLike) -> tuple[Array]:
+        """``(log(max(mean, 0) + floor),)``: the location of ``log y``."""
+        return (jnp.log(jnp.maximum(jnp.asarray(mean), 0.0) + self.floor),)
+
+    def outcome_table(self, y: ArrayLike) -> tuple[Array]:
+        """``(log y,)``."""
+        return (jnp.log(jnp.asarray(y)),)
+
+    def grid_log_likelihood(self, outcomes: tuple, noise: tuple) -> Array:
+        """``log p(y | mean) = -z^2 / 2 - log sigma - log(2 pi) / 2 - log y``, broadcast."""
+        (log_y,), (loc,) = outcomes, noise
+        z = (log_y - loc) / self.sigma
+        return -0.5 * z * z - jnp.log(self.sigma) - 0.5 * _LOG_2PI - log_y
+
+    def log_likelihood_bound(self, outcomes: tuple, noise: tuple) -> tuple[float, Array]:
+        """``log p(y | mean) <= -log sigma - log(2 pi) / 2 - log y``."""
+        return 0.0, -jnp.log(jnp.asarray(self.sigma)) - 0.5 * _LOG_2PI - outcomes[0]
 
 
 class PoissonSensor(AbstractSensor):
@@ -154,6 +241,37 @@ class PoissonSensor(AbstractSensor):
                 f"`{name}` must be non-negative counts for a PoissonSensor, got {arr!r}")
         if not bool(np.all(arr == np.round(arr))):
             raise ValueError(f"`{name}` must be integer counts for a PoissonSensor, got {arr!r}")
+
+    def outcome_support(self, max_mean: float | None = None,
+                        tail_eps: float = 1e-6) -> int | None:
+        """Counts ``0..C`` to sum over: ``C + 1`` for the smallest ``C`` with
+        ``P(Y > C) <= tail_eps`` at the largest expected count ``rate(max_mean)`` (the tail grows
+        with the rate, so it holds for every mean ``<= max_mean``); ``None`` when ``max_mean``
+        is ``None`` (counts are unbounded). Needs concrete values (float64 on the host)."""
+        if max_mean is None:
+            return None
+        if not (0.0 < float(tail_eps) < 1.0):
+            raise ValueError(f"`tail_eps` must be in (0, 1), got {tail_eps!r}")
+        return _poisson_max_count(float(self.rate(max_mean)), float(tail_eps)) + 1
+
+    def noise_table(self, mean: ArrayLike) -> tuple[Array, Array]:
+        """``(log rate, rate)`` of the expected count, ``log 0`` floored (finite)."""
+        rate = self.rate(mean)
+        return _safe_log(rate), rate
+
+    def outcome_table(self, y: ArrayLike) -> tuple[Array, Array]:
+        """``(y, log y!)``."""
+        y = jnp.asarray(y)
+        return y, gammaln(y + 1.0)
+
+    def grid_log_likelihood(self, outcomes: tuple, noise: tuple) -> Array:
+        """``log p(y | mean) = y log rate - rate - log y!`` (``y = 0`` gives ``-rate``)."""
+        (y, log_fact), (log_rate, rate) = outcomes, noise
+        return y * log_rate - rate - log_fact
+
+    def log_likelihood_bound(self, outcomes: tuple, noise: tuple) -> tuple[float, float]:
+        """A probability mass is ``<= 1``: ``(0, 0)``."""
+        return 0.0, 0.0
 
 
 class ThresholdSensor(AbstractSensor):
@@ -204,3 +322,25 @@ class ThresholdSensor(AbstractSensor):
             arr = np.asarray(y)
             if not bool(np.all((arr == 0) | (arr == 1))):
                 raise ValueError(f"`{name}` must be 0 or 1 for a ThresholdSensor, got {arr!r}")
+
+    def outcome_support(self, max_mean: float | None = None, tail_eps: float = 1e-6) -> int:
+        """``2``: the detector reads 0 or 1, whatever the mean."""
+        return 2
+
+    def noise_table(self, mean: ArrayLike) -> tuple[Array, Array]:
+        """``(log P(y = 1 | mean), log P(y = 0 | mean))``, ``log 0`` floored (finite)."""
+        p = self.detection_probability(mean)
+        return _safe_log(p), _safe_log(1.0 - p)
+
+    def outcome_table(self, y: ArrayLike) -> tuple[Array]:
+        """``(y,)``."""
+        return (jnp.asarray(y),)
+
+    def grid_log_likelihood(self, outcomes: tuple, noise: tuple) -> Array:
+        """``log p(y | mean) = y log p + (1 - y) log(1 - p)``, broadcast."""
+        y = outcomes[0]
+        return y * noise[0] + (1.0 - y) * noise[1]
+
+    def log_likelihood_bound(self, outcomes: tuple, noise: tuple) -> tuple[float, float]:
+        """A probability mass is ``<= 1``: ``(0, 0)``."""
+        return 0.0, 0.0

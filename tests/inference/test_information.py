@@ -34,7 +34,6 @@ from infomarl.plumes import (
     AbstractSensor,
     GaussianPlume,
     GaussianSensor,
-    LogNormalSensor,
     PoissonSensor,
     Scenario,
     SourceParams,
@@ -214,11 +213,10 @@ def test_poisson_exact_matches_monte_carlo_and_tail_bound():
     # vs unbiased Monte Carlo, so within 4 s.e. of the latter
     assert np.all(np.abs(np.asarray(exact.eig - mc.eig)) < 4 * np.asarray(mc.stderr) + 1e-5)
     assert np.all(np.asarray(exact.tail_mass) <= info.POISSON_TAIL_EPS)
-    # the automatic count bound: P(Y > C | max rate) <= eps (scipy's Poisson tail, float64)
-    rate = float(info.eig._max_rate(belief, scenario, cands[:, None]))
-    c = info.eig._poisson_max_count(rate, 1e-6)
-    assert stats.poisson.sf(c, rate) <= 1e-6 < stats.poisson.sf(c - 1, rate)
-    # under jit the count is static (max_count): a generous one gives the same value
+    # under jit the count is static (max_count): one past the sensor's own bound at the
+    # largest mean signal gives the same value
+    means = jax.vmap(lambda p: scenario.mean(p, cands))(belief.particles)
+    c = scenario.sensor.outcome_support(float(jnp.max(means)), info.POISSON_TAIL_EPS) - 1
     wide = jax.jit(lambda b: expected_information_gain(jax.random.key(1), b, scenario, cands,
                                                        max_count=c + 50))(belief)
     np.testing.assert_allclose(wide.eig, exact.eig, atol=1e-5)
@@ -250,32 +248,10 @@ def test_eig_non_negative_and_zero_for_point_mass(sensor):
         np.testing.assert_allclose(res.eig, 0.0, atol=1e-5)
 
 
-def test_loglik_tables_match_the_sensors():
-    # The EIG kernels' hoisted log-likelihoods equal each sensor's own (impossible outcomes:
-    # -inf there, <= -1e30 here).
-    rng = np.random.default_rng(0)
-    mean = jnp.asarray(np.concatenate([[0.0], rng.uniform(0, 3, 20)]), jnp.float32)[:, None]
-    cases = [
-        (GaussianSensor(sigma=0.3, relative=0.2), rng.normal(1, 1, 7)),
-        (LogNormalSensor(sigma=0.4), rng.uniform(0.1, 3, 7)),
-        (PoissonSensor(dt=2.0), np.arange(7.0)),
-        (PoissonSensor(dt=2.0, background=0.1), np.arange(7.0)),
-        (ThresholdSensor(threshold=1.0, false_alarm=0.0, miss=0.0), np.array([0.0, 1.0])),
-        (ThresholdSensor(threshold=1.0, softness=0.3), np.array([0.0, 1.0])),
-    ]
-    for sensor, y in cases:
-        y = jnp.asarray(y, jnp.float32)[None, :]
-        got = info.eig._loglik(sensor, info.eig._outcome_features(sensor, y),
-                           info.eig._mean_features(sensor, mean))
-        ref = np.asarray(sensor.log_likelihood(y, mean))
-        got = np.asarray(got)
-        impossible = np.isneginf(ref)
-        assert np.all(got[impossible] <= -1e29), type(sensor).__name__
-        np.testing.assert_allclose(got[~impossible], ref[~impossible], rtol=1e-5, atol=1e-5)
-
-
 class PlainGaussianSensor(AbstractSensor):
-    """A Gaussian sensor the EIG kernels do not know: it takes the generic likelihood path."""
+    """A sensor added outside the library: the EIG needs only its own methods. Its tables are
+    the plain ``(y,)`` and ``(mean,)`` and it offers no likelihood bound, so the Monte Carlo
+    log-sum-exp takes its two-pass fallback."""
 
     sigma: float = 1.0
 
@@ -285,9 +261,25 @@ class PlainGaussianSensor(AbstractSensor):
     def check_measurement(self, y, name="y"):
         pass
 
+    def outcome_support(self, max_mean=None, tail_eps=1e-6):
+        return None
 
-def test_generic_sensor_path_matches_the_hoisted_one():
-    # Same outcomes (same key, same numpyro Normal), so the same estimate up to rounding.
+    def noise_table(self, mean):
+        return (jnp.asarray(mean),)
+
+    def outcome_table(self, y):
+        return (jnp.asarray(y),)
+
+    def grid_log_likelihood(self, outcomes, noise):
+        return self.log_likelihood(outcomes[0], noise[0])
+
+    def log_likelihood_bound(self, outcomes, noise):
+        return None
+
+
+def test_a_new_sensor_needs_only_its_own_methods():
+    # Same outcomes (same key, same numpyro Normal) as GaussianSensor, so the same estimate up
+    # to rounding, through the generic tables and the fallback log-sum-exp.
     belief = gaussian_prior_belief(256)
     known = expected_information_gain(jax.random.key(3), belief, linear_scenario(1.0),
                                       SINGLE_ROWS, 32)

@@ -203,9 +203,56 @@ def test_threshold_moments(softness, mean, key):
     np.testing.assert_allclose(sensor.noise_std(mean), math.sqrt(p * (1 - p)), rtol=RTOL)
 
 
-def test_discrete_flags():
-    assert PoissonSensor.discrete and ThresholdSensor.discrete
-    assert not GaussianSensor.discrete and not LogNormalSensor.discrete
+# ---------------------------------------------------------------------------------------------
+# What the EIG asks of a sensor: outcome support, tables, grid log-likelihood, bound
+# ---------------------------------------------------------------------------------------------
+TABLE_CASES = [
+    (GaussianSensor(sigma=0.3, relative=0.2), np.array([-0.5, 0.0, 0.7, 1.0, 2.5, 4.0])),
+    (LogNormalSensor(sigma=0.4), np.array([1e-3, 0.1, 0.7, 1.0, 2.5, 4.0])),
+    (PoissonSensor(dt=2.0), np.arange(7.0)),
+    (PoissonSensor(dt=2.0, background=0.1), np.arange(7.0)),
+    (ThresholdSensor(threshold=1.0, false_alarm=0.0, miss=0.0), np.array([0.0, 1.0])),
+    (ThresholdSensor(threshold=1.0, softness=0.3), np.array([0.0, 1.0])),
+]
+TABLE_IDS = ["gaussian", "lognormal", "poisson", "poisson_bg", "threshold_hard", "threshold_soft"]
+
+
+@pytest.mark.parametrize(("sensor", "y"), TABLE_CASES, ids=TABLE_IDS)
+def test_grid_log_likelihood_and_bound(sensor, y):
+    # On a grid of outcomes [Y, 1] x means [1, 21] (zero mean included): the tables combined
+    # equal log_likelihood, except that impossible outcomes score a finite <= -1e30 (exp = 0),
+    # and the bound a(mean) + b(y) is above every entry.
+    mean = np.concatenate([[0.0], np.random.default_rng(0).uniform(0, 3, 20)])
+    y, mean = jnp.asarray(y, jnp.float32)[:, None], jnp.asarray(mean, jnp.float32)[None, :]
+    outcomes, noise = sensor.outcome_table(y), sensor.noise_table(mean)
+    got = np.asarray(sensor.grid_log_likelihood(outcomes, noise))
+    ref = np.asarray(sensor.log_likelihood(y, mean))
+    impossible = np.isneginf(ref)
+    assert np.all(got[impossible] <= -1e29) and np.all(np.isfinite(got))
+    np.testing.assert_allclose(got[~impossible], ref[~impossible], rtol=RTOL, atol=10 * ATOL)
+    a, b = sensor.log_likelihood_bound(outcomes, noise)
+    assert np.all(ref <= np.asarray(a + b) + ATOL)
+
+
+@pytest.mark.parametrize(("dt", "background", "max_mean", "eps"),
+                         [(1.0, 0.0, 3.0, 1e-6), (50.0, 0.01, 0.4, 1e-6), (2.0, 0.5, 0.0, 1e-3)])
+def test_poisson_outcome_support_is_the_tail_bound(dt, background, max_mean, eps):
+    # V = C + 1 with C the smallest count with P(Y > C | rate(max_mean)) <= eps: scipy's
+    # float64 Poisson tail on both sides of C.
+    sensor = PoissonSensor(dt=dt, background=background)
+    rate = (max_mean + background) * dt
+    c = sensor.outcome_support(max_mean, eps) - 1
+    assert stats.poisson.sf(c, rate) <= eps
+    assert c == 0 or stats.poisson.sf(c - 1, rate) > eps
+    assert sensor.outcome_support(None) is None  # unbounded without a bound on the mean
+    with pytest.raises(ValueError, match="tail_eps"):
+        sensor.outcome_support(1.0, 0.0)
+
+
+def test_outcome_supports():
+    assert ThresholdSensor(threshold=1.0).outcome_support(None) == 2
+    assert GaussianSensor(sigma=1.0).outcome_support(5.0) is None
+    assert LogNormalSensor(sigma=1.0).outcome_support(5.0) is None
 
 
 # ---------------------------------------------------------------------------------------------

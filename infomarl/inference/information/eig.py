@@ -13,7 +13,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.special import gammaln, logsumexp
+from jax.scipy.special import logsumexp
 
 from infomarl._validation import as_float_array, check_finite, check_positive_int, is_concrete
 from infomarl.inference.belief import ParticleBelief
@@ -23,7 +23,6 @@ from infomarl.inference.information._samples import (
     check_method,
     normalize,
 )
-from infomarl.plumes.sensors import GaussianSensor, LogNormalSensor, PoissonSensor, ThresholdSensor
 from infomarl.plumes.source import Scenario
 from infomarl.types import Array, ArrayLike, PRNGKey
 
@@ -33,7 +32,6 @@ __all__ = ["EIGResult", "EIG_METHODS", "POISSON_TAIL_EPS", "expected_information
 #: with ``P(Y > C | lambda_max) <= POISSON_TAIL_EPS`` (see :func:`expected_information_gain`).
 POISSON_TAIL_EPS = 1e-6
 EIG_METHODS = ("auto", "exact", "mc")
-_LOG_2PI = math.log(2.0 * math.pi)
 
 
 class EIGResult(NamedTuple):
@@ -53,81 +51,35 @@ class EIGResult(NamedTuple):
     tail_mass: Array
 
 
-_IMPOSSIBLE = -1e30
+# A finite floor for log-weights: zero weights stay exactly 0 after ``exp``, with no NaN.
+_LOG_WEIGHT_FLOOR = -1e30
 
 
-def _safe_log(p: Array) -> Array:
-    return jnp.maximum(jnp.log(jnp.maximum(p, 0.0)), _IMPOSSIBLE)
+def _per_measurement(tables: tuple, j: int) -> tuple:
+    return tuple(t[j] for t in tables)
 
 
-def _mean_features(sensor, mean: Array) -> tuple[Array, ...]:
-    if isinstance(sensor, GaussianSensor):
-        std = sensor.std(mean)
-        return mean, 1.0 / std, -jnp.log(std) - 0.5 * _LOG_2PI
-    if isinstance(sensor, PoissonSensor):
-        rate = sensor.rate(mean)
-        return _safe_log(rate), rate
-    if isinstance(sensor, ThresholdSensor):
-        p = sensor.detection_probability(mean)
-        return _safe_log(p), _safe_log(1.0 - p)
-    if isinstance(sensor, LogNormalSensor):
-        return (jnp.log(jnp.maximum(mean, 0.0) + sensor.floor),)
-    return (mean,)
-
-
-def _outcome_features(sensor, y: Array) -> tuple[Array, ...]:
-    if isinstance(sensor, PoissonSensor):
-        return y, gammaln(y + 1.0)
-    if isinstance(sensor, LogNormalSensor):
-        return (jnp.log(y),)
-    return (y,)
-
-
-def _loglik(sensor, yf: tuple[Array, ...], mf: tuple[Array, ...]) -> Array:
-    """Elementwise ``log p(y | mean)`` from broadcastable feature tuples.
-
-    Equals ``sensor.log_likelihood(y, mean)``, except that impossible outcomes of the Poisson
-    and threshold sensors score ``<= _IMPOSSIBLE`` rather than ``-inf``.
-    """
-    if isinstance(sensor, GaussianSensor):
-        mean, inv_std, const = mf
-        z = (yf[0] - mean) * inv_std
-        return const - 0.5 * z * z
-    if isinstance(sensor, PoissonSensor):
-        y, log_fact = yf
-        log_rate, rate = mf
-        return y * log_rate - rate - log_fact  # y = 0 gives -rate exactly
-    if isinstance(sensor, ThresholdSensor):
-        y = yf[0]
-        return y * mf[0] + (1.0 - y) * mf[1]
-    if isinstance(sensor, LogNormalSensor):
-        (log_y,), (loc,) = yf, mf
-        z = (log_y - loc) / sensor.sigma
-        return -0.5 * z * z - jnp.log(sensor.sigma) - 0.5 * _LOG_2PI - log_y
-    return sensor.log_likelihood(yf[0], mf[0])
+def _joint_loglik(sensor, yf, mf, num_measurements: int) -> Array:
+    """``sum_j log p(y_j | mean_j)`` from the sensor's tables, the measurement axis ``j``
+    leading in every table (``sensor.grid_log_likelihood`` per measurement)."""
+    total = sensor.grid_log_likelihood(_per_measurement(yf, 0), _per_measurement(mf, 0))
+    for j in range(1, num_measurements):
+        total = total + sensor.grid_log_likelihood(_per_measurement(yf, j),
+                                                   _per_measurement(mf, j))
+    return total
 
 
 def _log_upper_bound(sensor, yf, mf, lw: Array, num_measurements: int) -> Array | None:
     """An upper bound on ``lw_n + sum_j log p(y_j | mean_jn)`` over ``n``, broadcastable to
-    ``[S, M]`` (features as in :func:`_eig_mc`), or ``None`` for sensors without one."""
-    if isinstance(sensor, GaussianSensor):  # log p <= -log std - log(2 pi) / 2
-        const = sum(mf[2][j] for j in range(num_measurements))  # [S, 1, N]
-        return jnp.max(const + lw, -1)
-    if isinstance(sensor, PoissonSensor | ThresholdSensor):  # a pmf is <= 1
-        return jnp.max(lw)
-    if isinstance(sensor, LogNormalSensor):  # log p <= -log sigma - log(2 pi) / 2 - log y
-        log_y = sum(yf[0][j][..., 0] for j in range(num_measurements))  # [S, M]
-        const = -jnp.log(jnp.asarray(sensor.sigma)) - 0.5 * _LOG_2PI
-        return jnp.max(lw) + num_measurements * const - log_y
-    return None
-
-
-def _joint_loglik(sensor, yf, mf, num_measurements: int) -> Array:
-    """``sum_j log p(y_j | mean_j)`` with the measurement axis ``j`` leading in every feature."""
-    total = _loglik(sensor, tuple(f[0] for f in yf), tuple(f[0] for f in mf))
-    for j in range(1, num_measurements):
-        total = total + _loglik(sensor, tuple(f[j] for f in yf), tuple(f[j] for f in mf))
-    return total
+    ``[S, M]`` (tables as in :func:`_eig_mc`), from the sensor's ``log_likelihood_bound``
+    ``log p(y | mean) <= a(mean) + b(y)``; ``None`` where the sensor has none."""
+    parts = [sensor.log_likelihood_bound(_per_measurement(yf, j), _per_measurement(mf, j))
+             for j in range(num_measurements)]
+    if any(part is None for part in parts):
+        return None
+    per_mean = sum(a for a, _ in parts)  # [S, 1, N] or scalar
+    per_outcome = sum(b for _, b in parts)  # [S, M, 1] or scalar
+    return (jnp.max(per_mean + lw, -1, keepdims=True) + per_outcome)[..., 0]
 
 
 # =============================================================================================
@@ -164,8 +116,8 @@ def _eig_mc(key: PRNGKey, belief: ParticleBelief, scenario: Scenario, sets: Arra
     means_gen = means[..., idx]  # [S, J, M]
     # The same key for every set: common random numbers across candidates.
     y = jax.vmap(lambda mu: sensor.sample(key_y, mu))(means_gen)  # [S, J, M]
-    yf = _outcome_features(sensor, y)
-    mf = _mean_features(sensor, means)
+    yf = sensor.outcome_table(y)
+    mf = sensor.noise_table(means)
     # Move the measurement axis first: features [J, S, M, 1] (outcomes), [J, S, 1, N] (means).
     yf_b = tuple(jnp.moveaxis(f, 1, 0)[..., None] for f in yf)
     mf_b = tuple(jnp.moveaxis(f, 1, 0)[..., None, :] for f in mf)
@@ -207,10 +159,10 @@ def _eig_exact(belief: ParticleBelief, scenario: Scenario, sets: Array,
     values = jnp.arange(num_values, dtype=dtype)  # Poisson counts 0..C, or detections {0, 1}
     grid = jnp.stack(jnp.meshgrid(*([values] * num_meas), indexing="ij"), -1).reshape(
         -1, num_meas)  # [G, J]
-    yf = tuple(f.T[:, None, :, None] for f in _outcome_features(sensor, grid))  # [J, 1, G, 1]
-    mf = tuple(jnp.moveaxis(f, 1, 0)[..., None, :] for f in _mean_features(sensor, means))
+    yf = tuple(f.T[:, None, :, None] for f in sensor.outcome_table(grid))  # [J, 1, G, 1]
+    mf = tuple(jnp.moveaxis(f, 1, 0)[..., None, :] for f in sensor.noise_table(means))
 
-    lw_safe = jnp.maximum(lw, _IMPOSSIBLE)  # zero weights stay exactly 0 after exp, no NaN
+    lw_safe = jnp.maximum(lw, _LOG_WEIGHT_FLOOR)  # zero weights stay exactly 0 after exp, no NaN
     barrier = jax.lax.optimization_barrier
     # Two passes over [S, G, N], each one fused reduction over the particles. The barriers keep
     # XLA from sharing the passes' elementwise work or merging the later sums over outcomes
@@ -231,22 +183,10 @@ def _eig_exact(belief: ParticleBelief, scenario: Scenario, sets: Array,
 
 
 @jax.jit
-def _max_rate(belief: ParticleBelief, scenario: Scenario, sets: Array) -> Array:
-    rate = scenario.sensor.rate(_means(belief, scenario, sets))
-    return jnp.max(jnp.where(belief.log_weights > -jnp.inf, rate, 0.0))
-
-
-def _poisson_max_count(rate: float, tail_eps: float) -> int:
-    """Smallest ``C`` with ``P(Y > C) <= tail_eps`` for ``Y ~ Poisson(rate)`` (float64)."""
-    if not rate > 0:
-        return 0
-    hi = int(math.ceil(rate + 12.0 * math.sqrt(rate) + 40.0))
-    ks = np.arange(hi + 1, dtype=np.float64)
-    log_fact = np.concatenate([[0.0], np.cumsum(np.log(np.arange(1, hi + 1, dtype=np.float64)))])
-    pmf = np.exp(ks * math.log(rate) - rate - log_fact)
-    upper = np.cumsum(pmf[::-1])[::-1]  # upper[c] = P(Y >= c), up to a negligible tail past hi
-    above = np.append(upper[1:], 0.0)  # above[c] = P(Y > c)
-    return int(np.argmax(above <= tail_eps))
+def _max_mean(belief: ParticleBelief, scenario: Scenario, sets: Array) -> Array:
+    """The largest mean signal over the candidates and the particles of positive weight."""
+    means = _means(belief, scenario, sets)
+    return jnp.max(jnp.where(belief.log_weights > -jnp.inf, means, -jnp.inf))
 
 
 def _candidate_sets(candidates, joint: bool) -> tuple[Array, tuple[int, ...]]:
@@ -271,7 +211,7 @@ def _candidate_sets(candidates, joint: bool) -> tuple[Array, tuple[int, ...]]:
 
 def expected_information_gain(
     key: PRNGKey,
-    belief: ParticleBelief,
+    belief,
     scenario: Scenario,
     candidates: ArrayLike,
     num_outcomes: int = 64,
@@ -290,16 +230,20 @@ def expected_information_gain(
     ``D_KL(posterior || belief)`` of the update). All candidates are evaluated in one jitted,
     batched call; shapes are static.
 
-    * Discrete sensors, ``method="exact"`` (the default ``"auto"`` choice for ``PoissonSensor``
-      and ``ThresholdSensor``): an exact sum over outcomes, ``sum_y sum_i w_i p(y | theta_i)
-      [log p(y | theta_i) - log p(y)]``, non-negative (tiny negatives from rounding are
-      clipped) and 0 for a point-mass belief. Poisson counts are summed over ``0..C``, where
-      ``C = max_count`` or, when ``None``, the smallest count with
-      ``P(Y > C | lambda_max) <= tail_eps`` for the largest expected count ``lambda_max``
-      over the candidates and the particles of positive weight (the Poisson tail grows with
-      the rate, so every particle's tail is below ``tail_eps``); ``C + 1`` is rounded up to a
-      multiple of 8 to share compilations. The left-out mass is returned as ``tail_mass``.
-      Choosing ``C`` from the data needs concrete inputs: under ``jit`` pass ``max_count``.
+    * Discrete sensors (``sensor.discrete``), ``method="exact"`` (the default ``"auto"``
+      choice for them, e.g. ``PoissonSensor`` and ``ThresholdSensor``): an exact sum over
+      outcomes, ``sum_y sum_i w_i p(y | theta_i) [log p(y | theta_i) - log p(y)]``,
+      non-negative up to rounding (tiny negatives are clipped to 0) and 0 for a point-mass
+      belief. The outcomes ``0..V-1`` come from the sensor's ``outcome_support``: a bounded
+      support is used whole (a detector's ``V = 2``, or ``max_count + 1`` if smaller); an
+      unbounded one (Poisson counts) is cut at ``V = max_count + 1`` or, when ``max_count``
+      is ``None``, at the sensor's ``outcome_support(max_mean, tail_eps)`` for the largest
+      mean signal ``max_mean`` over the candidates and the particles of positive weight (for
+      the Poisson sensor, the smallest ``C`` with ``P(Y > C | lambda_max) <= tail_eps``; the
+      tail grows with the rate, so every particle's tail is below ``tail_eps``), rounded up
+      to a multiple of 8 to share compilations. The left-out mass is returned as
+      ``tail_mass``. Choosing the cut from the data needs concrete inputs: under ``jit`` pass
+      ``max_count``.
     * Continuous sensors (and ``method="mc"``): Monte Carlo over ``M = num_outcomes``
       simulated outcomes ``y_m ~ p(y | theta_{i_m})``, ``i_m ~ w``, with the marginal
       likelihood evaluated exactly under the particle mixture (``O(M N)`` per candidate):
@@ -311,16 +255,25 @@ def expected_information_gain(
       slightly negative where the EIG is ~0.
 
     Cost: the Monte Carlo path makes one fused pass over ``K x M x N`` likelihoods (plus the
-    ``K x N`` plume means); the exact path two passes over ``K x (C+1) x N`` (Poisson) or
-    ``K x 2 x N`` (threshold). For ``GaussianSensor``, ``LogNormalSensor``, ``PoissonSensor``
-    and ``ThresholdSensor`` the per-particle factors of the likelihood are computed once per
-    candidate, not per outcome; other sensors call their ``log_likelihood`` (and, for the
-    log-sum-exp, need a rarely taken fallback, which ``vmap`` evaluates anyway). ``tail_mass``
-    is accurate to float rounding (~1e-7 in float32).
+    ``K x N`` plume means); the exact path two passes over ``K x V x N``. The sensor's
+    ``noise_table`` (per candidate and particle) and ``outcome_table`` (per outcome) are
+    computed once, and its ``grid_log_likelihood`` combines them in the inner loop; its
+    ``log_likelihood_bound`` stabilises the Monte Carlo log-sum-exp in that one pass (a sensor
+    whose bound is ``None`` gets a rarely taken two-pass fallback, which ``vmap`` evaluates
+    anyway). ``tail_mass`` is accurate to float rounding (~1e-7 in float32). The kernels are
+    cached jitted functions (compiled once per shape and sensor type); calling this under
+    your own ``jit`` is fine too.
+
+    Other beliefs: when ``belief`` is not a ``ParticleBelief`` (e.g. a ``GridBelief``, the
+    exact posterior on a grid), the call is dispatched to
+    ``belief.expected_information_gain(key, scenario, candidates, num_outcomes=num_outcomes,
+    joint=joint)``, which returns an :class:`EIGResult` of the same shapes; ``method``,
+    ``max_count``, ``tail_eps`` and ``max_outcomes`` apply to particle beliefs only.
 
     Args:
         key: PRNG key (used by the Monte Carlo path only).
-        belief: the current ``ParticleBelief`` (``N`` particles).
+        belief: the current ``ParticleBelief`` (``N`` particles), or another belief with an
+            ``expected_information_gain`` method (see above).
         scenario: the ``Scenario`` (plume, sensor, prior; the prior is not used).
         candidates: positions (m). ``[K, 2]``: ``K`` separate candidates, one EIG each.
             With ``joint=True``: ``[K, 2]`` is *one* set of ``K`` measurements taken together
@@ -329,11 +282,13 @@ def expected_information_gain(
         num_outcomes: ``M``, simulated outcomes per candidate (Monte Carlo path).
         joint: treat ``candidates`` as joint measurement sets (see above).
         method: ``"auto"``, ``"exact"`` (discrete sensors only) or ``"mc"``.
-        max_count: Poisson truncation ``C`` (static); ``None`` chooses it from ``tail_eps``.
-        tail_eps: Poisson tail probability left out (default :data:`POISSON_TAIL_EPS`).
-        max_outcomes: the most outcome combinations an exact sum may enumerate (``(C+1)^K``
-            for a joint Poisson set, ``2^K`` for threshold detectors); beyond it ``"auto"``
-            uses Monte Carlo and ``"exact"`` raises.
+        max_count: the largest outcome an exact sum runs over (static, e.g. Poisson counts
+            ``0..max_count``); ``None`` lets the sensor choose from ``tail_eps``.
+        tail_eps: tail probability left out of an unbounded support (default
+            :data:`POISSON_TAIL_EPS`).
+        max_outcomes: the most outcome combinations an exact sum may enumerate (``V^K`` for a
+            joint set of ``K`` measurements: ``(C+1)^K`` Poisson, ``2^K`` detectors); beyond it
+            ``"auto"`` uses Monte Carlo and ``"exact"`` raises.
 
     Returns:
         An :class:`EIGResult` ``(eig, stderr, tail_mass)``, each of shape ``[K]`` (single),
@@ -350,6 +305,12 @@ def expected_information_gain(
         >>> res.eig.shape, bool(res.eig[1] > 0)
         ((2,), True)
     """
+    if not isinstance(belief, ParticleBelief):
+        if getattr(type(belief), "expected_information_gain", None) is None:
+            raise TypeError("`belief` must be a ParticleBelief or a belief with an "
+                            f"expected_information_gain method, got {type(belief).__name__}")
+        return belief.expected_information_gain(key, scenario, candidates,
+                                                num_outcomes=num_outcomes, joint=joint)
     check_belief("belief", belief)
     if not isinstance(scenario, Scenario):
         raise TypeError(f"`scenario` must be a Scenario, got {type(scenario).__name__}")
@@ -365,25 +326,28 @@ def expected_information_gain(
     sensor = scenario.sensor
 
     num_values = None
-    if isinstance(sensor, ThresholdSensor):
-        num_values = 2
-    elif isinstance(sensor, PoissonSensor) and method != "mc":
+    if sensor.discrete and method != "mc":
+        bounded = sensor.outcome_support(None, tail_eps)  # a support whatever the mean, if any
         if max_count is not None:
             if isinstance(max_count, bool) or not isinstance(max_count, int | np.integer) or \
                     max_count < 0:
                 raise ValueError(f"`max_count` must be a non-negative int, got {max_count!r}")
-            num_values = int(max_count) + 1
+            num_values = int(max_count) + 1 if bounded is None else min(int(max_count) + 1,
+                                                                        bounded)
+        elif bounded is not None:
+            num_values = bounded
         else:
             if not (0.0 < float(tail_eps) < 1.0):
                 raise ValueError(f"`tail_eps` must be in (0, 1), got {tail_eps!r}")
             if not is_concrete(belief, scenario, sets):
-                raise ValueError("`max_count` must be given for a PoissonSensor when the belief, "
-                                 "scenario or candidates are traced (e.g. under jit)")
-            rate = float(_max_rate(belief, scenario, sets))
-            num_values = -(-(_poisson_max_count(rate, float(tail_eps)) + 1) // 8) * 8
+                raise ValueError(f"`max_count` must be given for a {type(sensor).__name__} when "
+                                 "the belief, scenario or candidates are traced (e.g. under jit)")
+            max_mean = float(_max_mean(belief, scenario, sets))
+            num_values = sensor.outcome_support(max_mean, float(tail_eps))
+            num_values = -(-num_values // 8) * 8
     if method == "exact" and num_values is None:
-        raise ValueError(f"`method`='exact' needs a PoissonSensor or ThresholdSensor, got "
-                         f"{type(sensor).__name__}")
+        raise ValueError(f"`method`='exact' needs a discrete sensor (one with an outcome "
+                         f"support), got {type(sensor).__name__}")
     use_exact = method != "mc" and num_values is not None
     if use_exact and num_values**num_meas > max_outcomes:
         if method == "exact":
