@@ -3,6 +3,7 @@
 from infomarl.envs.base import Box, Discrete, MultiAgentEnv
 from infomarl.envs.matrix_game import MatrixGame
 from infomarl.envs.plume_search import MOVES, PlumeSearch, PlumeSearchState
+from infomarl.envs.source_seeking import SeekingState, SeekingView, SourceSeeking
 
 __all__ = ["MultiAgentEnv", "Box", "Discrete", "PlumeSearch", "PlumeSearchState", "MOVES",
-           "MatrixGame"]
+           "MatrixGame", "SourceSeeking", "SeekingState", "SeekingView"]

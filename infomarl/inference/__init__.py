@@ -9,6 +9,7 @@ from infomarl.inference import (
     resampling,
 )
 from infomarl.inference.belief import MeasurementLog, ParticleBelief
+from infomarl.inference.grid import GridBelief, HitModel
 from infomarl.inference.information import (
     EIGResult,
     action_mutual_information,
@@ -25,6 +26,8 @@ from infomarl.inference.particle_filter import FilterState, UpdateInfo
 
 __all__ = [
     "ParticleBelief",
+    "GridBelief",
+    "HitModel",
     "MeasurementLog",
     "FilterState",
     "UpdateInfo",

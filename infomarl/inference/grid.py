@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import equinox as eqx
 import jax
@@ -550,9 +551,7 @@ class GridBelief(eqx.Module):
         if self.dims != 2 or not self.has_rate_axis:
             raise ValueError("to_particles needs a 2-D grid with a log-rate axis "
                              "(GridBelief.from_prior)")
-        a = self.atoms()
-        return ParticleBelief(SourceParams(a[:, 0], a[:, 1], a[:, 2]),
-                              _normalize(self.log_probs).reshape(-1))
+        return _to_particles(self)
 
     # -- likelihoods -------------------------------------------------------------------------
     def _check_model(self, model) -> None:
@@ -616,30 +615,27 @@ class GridBelief(eqx.Module):
         self._check_model(model)
         where = jnp.asarray(where)
         y = jnp.asarray(y)
-        if is_concrete(where, y):
+        if is_concrete(where, y, mask):
             width = model.dims if isinstance(model, HitModel) else 2
+            keep = np.ones(y.shape, bool) if mask is None else np.broadcast_to(
+                np.asarray(mask, bool), y.shape)
             if where.shape[-1:] != (width,) or where.ndim > 2 or y.shape != where.shape[:-1]:
                 raise ValueError(f"`where` must be [{width}] or [K, {width}] and `y` [] or "
                                  f"[K], got shapes {where.shape} and {y.shape}")
             if isinstance(model, HitModel):
-                w = np.asarray(where)
+                w = np.asarray(where)[keep]
                 if not np.all((w >= 0) & (w < model.grid_size)):
                     raise ValueError(f"`where` must be cells inside the grid, got {w!r}")
-                yy = np.asarray(y)
+                yy = np.asarray(y)[keep]
                 if not np.all((yy >= 0) & (yy < model.num_hits) & (yy == np.round(yy))):
                     raise ValueError(f"`y` must be hits in 0..{model.num_hits - 1}, got {yy!r}")
             else:
-                model.check_inputs(where, y)
+                model.check_inputs(np.asarray(where)[keep], np.asarray(y)[keep])
         if where.ndim == 1:
             where, y = where[None], y[None]
-        ll = jax.vmap(lambda w, v: self.log_likelihood(model, w, v))(where, y)
-        if mask is not None:
-            ll = jnp.where(jnp.reshape(jnp.asarray(mask, bool), (-1,) + (1,) * (ll.ndim - 1)),
-                           ll, 0.0)
-        new = self.log_probs + jnp.sum(ll, 0)
-        norm = logsumexp(new)
-        lp = jnp.where(jnp.isfinite(norm), new - norm, self.log_probs)
-        return GridBelief(lp, self.lo, self.spacing, self.log_rates)
+        if mask is None:
+            mask = jnp.ones(where.shape[:1], bool)
+        return _update(self, model, where, y, jnp.reshape(jnp.asarray(mask, bool), (-1,)))
 
     def exclude(self, cells: ArrayLike) -> GridBelief:
         """The belief given that the source is in none of ``cells`` (int ``[d]`` / ``[K, d]``)."""
@@ -774,7 +770,7 @@ class GridBelief(eqx.Module):
             if is_concrete(cand) and not bool(np.all((np.asarray(cand) >= 0)
                                                      & (np.asarray(cand) < scenario.grid_size))):
                 raise ValueError("`candidates` must be cells inside the grid")
-            eig = self._hit_eig(scenario, sets.astype(jnp.int32))
+            eig = _hit_eig(self, scenario, sets.astype(jnp.int32))
             zero = jnp.zeros_like(eig)
             return EIGResult(eig.reshape(out_shape), zero.reshape(out_shape),
                              zero.reshape(out_shape))
@@ -786,9 +782,7 @@ class GridBelief(eqx.Module):
             if max_count is None:
                 if not is_concrete(self.log_probs, sets, scenario):
                     raise ValueError("`max_count` must be given for a PoissonSensor under jit")
-                rate = sensor.rate(self._scenario_means(scenario, sets.reshape(-1, 2)))
-                live = jnp.isfinite(self.log_probs)
-                rmax = float(jnp.max(jnp.where(live, rate, 0.0)))
+                rmax = float(_max_rate(self, scenario, sets.reshape(-1, 2)))
                 if not 0.0 < float(tail_eps) < 1.0:
                     raise ValueError(f"`tail_eps` must be in (0, 1), got {tail_eps!r}")
                 max_count = _poisson_max_count(rmax, float(tail_eps))
@@ -799,6 +793,39 @@ class GridBelief(eqx.Module):
         else:
             return expected_information_gain(key, self.to_particles(), scenario, candidates,
                                              num_outcomes, joint=joint)
-        eig, tail = self._scenario_eig(scenario, sets, num_values)
+        eig, tail = _scenario_eig(self, scenario, sets, num_values)
         return EIGResult(eig.reshape(out_shape), jnp.zeros_like(eig).reshape(out_shape),
                          tail.reshape(out_shape))
+
+
+@jax.jit
+def _update(belief: GridBelief, model, where: Array, y: Array, mask: Array) -> GridBelief:
+    ll = jax.vmap(lambda w, v: belief.log_likelihood(model, w, v))(where, y)
+    ll = jnp.where(jnp.reshape(mask, (-1,) + (1,) * (ll.ndim - 1)), ll, 0.0)
+    new = belief.log_probs + jnp.sum(ll, 0)
+    norm = logsumexp(new)
+    lp = jnp.where(jnp.isfinite(norm), new - norm, belief.log_probs)
+    return GridBelief(lp, belief.lo, belief.spacing, belief.log_rates)
+
+
+@jax.jit
+def _hit_eig(belief: GridBelief, model: HitModel, sets: Array) -> Array:
+    return belief._hit_eig(model, sets)
+
+
+@partial(jax.jit, static_argnames=("num_values",))
+def _scenario_eig(belief: GridBelief, scenario: Scenario, sets: Array, num_values: int):
+    return belief._scenario_eig(scenario, sets, num_values)
+
+
+@jax.jit
+def _max_rate(belief: GridBelief, scenario: Scenario, xy: Array) -> Array:
+    rate = scenario.sensor.rate(belief._scenario_means(scenario, xy))
+    return jnp.max(jnp.where(jnp.isfinite(belief.log_probs), rate, 0.0))
+
+
+@jax.jit
+def _to_particles(belief: GridBelief) -> ParticleBelief:
+    a = belief.atoms()
+    return ParticleBelief(SourceParams(a[:, 0], a[:, 1], a[:, 2]),
+                          _normalize(belief.log_probs).reshape(-1))

@@ -6,6 +6,14 @@ from infomarl.policies.heuristics import (
     info_gain_motion,
     random_motion,
 )
+from infomarl.policies.infotaxis import (
+    SeekingHeuristic,
+    greedy,
+    infotaxis,
+    mean_distance,
+    random_walk,
+    space_aware_infotaxis,
+)
 from infomarl.policies.vm3ac import (
     VM3ACConfig,
     act,
@@ -18,4 +26,5 @@ from infomarl.policies.vm3ac import (
 
 __all__ = ["Heuristic", "info_gain_motion", "cost_weight_motion", "random_motion",
            "VM3ACConfig", "masac_config", "make_train", "make_trainer", "act", "shared_latent",
-           "evaluate"]
+           "evaluate", "SeekingHeuristic", "infotaxis", "space_aware_infotaxis", "greedy",
+           "mean_distance", "random_walk"]
