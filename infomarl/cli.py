@@ -81,6 +81,29 @@ def build_parser() -> argparse.ArgumentParser:
                          "sampled (the training behaviour)")
     ev.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     ev.add_argument("--out", default="results", help="output folder (default results/)")
+
+    sk = sub.add_parser(
+        "seek", help="source seeking on OTTO's grid POMDP: arrival times of the heuristics",
+        description="Runs infotaxis, space-aware infotaxis, greedy, mean-distance and random "
+                    "search on the same episodes (batched with vmap); writes OUT/seek.json "
+                    "(arrival-time statistics with standard errors) and OUT/seek.png.")
+    sk.add_argument("--dims", type=int, default=2, help="space dimensions, 1-3 (default 2)")
+    sk.add_argument("--lambda-over-dx", type=float, default=3.0,
+                    help="plume length scale in cells, >= 1 (default 3)")
+    sk.add_argument("--r-dt", type=float, default=2.0,
+                    help="source rate times the time step, > 0 (default 2)")
+    sk.add_argument("--policy", default="all",
+                    help="infotaxis, space_aware_infotaxis, greedy, mean_distance, random, a "
+                         "comma-separated list, or all (default)")
+    sk.add_argument("--episodes", type=int, default=1000, help="episodes (default 1000)")
+    sk.add_argument("--agents", type=int, default=1,
+                    help="agents sharing hits (default 1, OTTO's task)")
+    sk.add_argument("--max-steps", type=int, default=1000,
+                    help="step cap; later arrivals count as failures (default 1000)")
+    sk.add_argument("--batch", type=int, default=256, help="parallel episodes (default 256)")
+    sk.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    sk.add_argument("--out", default="results", help="output folder (default results/)")
+    sk.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     return parser
 
 
@@ -205,6 +228,36 @@ def main(argv: list[str] | None = None) -> int:
         from pathlib import Path
 
         print(f"wrote {Path(args.out) / 'evaluation.json'}")
+        return 0
+    if args.command == "seek":
+        for name in ("--episodes", "--agents", "--max-steps", "--batch"):
+            _positive(parser, name, getattr(args, name.strip("-").replace("-", "_")))
+        from infomarl.experiments.seek import SeekConfig, run_seek
+        from infomarl.policies.infotaxis import SEEKING_POLICIES
+
+        policies = SEEKING_POLICIES if args.policy == "all" else tuple(
+            p.strip() for p in args.policy.split(","))
+        try:
+            summary = run_seek(SeekConfig(
+                dims=args.dims, lambda_over_dx=args.lambda_over_dx, r_dt=args.r_dt,
+                policies=policies, episodes=args.episodes, num_agents=args.agents,
+                max_steps=args.max_steps, batch=args.batch, seed=args.seed, out=args.out,
+                progress=not args.no_progress))
+        except (ValueError, TypeError) as err:
+            parser.error(str(err))
+        print(f"grid {summary['grid_size']}^{args.dims}, H = {summary['num_hits']}, "
+              f"{args.agents} agent(s), {args.episodes} episodes")
+        print(f"{'policy':>22} {'mean':>13} {'median':>13} {'p95':>13} {'failed':>13}")
+        for name, s in summary["policies"].items():
+            if s["found"]:
+                cols = [f"{s[k]:.1f} ± {s[k + '_se']:.1f}" for k in ("mean", "median", "p95")]
+            else:
+                cols = ["-"] * 3
+            cols.append(f"{100 * s['failure_rate']:.1f} ± {100 * s['failure_rate_se']:.1f}%")
+            print(f"{name:>22} " + " ".join(f"{c:>13}" for c in cols))
+        from pathlib import Path
+
+        print(f"wrote {Path(args.out) / 'seek.json'} and {Path(args.out) / 'seek.png'}")
         return 0
     parser.error(f"unknown command {args.command!r}")
     return 2
