@@ -78,6 +78,7 @@ nav:
       - Quickstart: tutorials/01_quickstart.ipynb
       - Decentralized inference: tutorials/02_decentralized.ipynb
       - Plume models and sensors: tutorials/03_plume_models_and_sensors.ipynb
+      - Information: tutorials/05_information.ipynb
   - Benchmarks: benchmarks.md
   - API reference:
       - reference/index.md
