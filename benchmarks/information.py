@@ -12,7 +12,15 @@ Float32 on the CPU, after compilation. Prints one JSON line.
   ``sensor.log_likelihood``; ``loglik_only`` sums log-likelihoods, without the ``exp``.
 * ``nmc_*``: ``nmc_eig`` on the linear-Gaussian model ``y = D theta + eps`` (3 x 2 design,
   prior sds [1, 1.5], unit noise) at a 1 % relative standard error: ``num_inner`` puts the
-  ``O(1/M)`` bias at a quarter of it, ``num_outer`` comes from a pilot run.
+  ``O(1/M)`` bias at a quarter of it, ``num_outer`` comes from a pilot run (20 000 outer
+  samples). ``nmc_floor_ms``
+  is the bare computation on the same number of draws: the ``N x M`` Gaussian log-likelihoods
+  written out by hand (pool means laid out ``[K, M]``), reduced by ``logsumexp`` over the
+  pool, in one jitted expression (the fastest of a few block sizes);
+  ``nmc_floor_with_sampling_ms`` draws the ``N + M`` prior samples and the noise inside it
+  too. ``*_min_ms`` are the fastest of the repeats (the machine is shared: medians wander).
+  ``nmc_pyro_s_quoted`` is pyro's ``nmc_eig`` at the same accuracy
+  as quoted in the issue (2.78 s; pyro is not installed here, so not measured).
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 import numpyro
 import numpyro.distributions as dist
+from jax.scipy.special import logsumexp
 
 from benchmarks._common import emit, timeit
 from infomarl.experiments.demo import default_scenario
@@ -34,6 +43,7 @@ from infomarl.plumes import PoissonSensor, Scenario
 K, N, M = 64, 4096, 64
 PRIOR_SDS = (1.0, 1.5)
 DESIGN = ((1.0, 0.0), (0.0, 1.0), (1.0, 1.0))
+PYRO_NMC_S = 2.78  # pyro's nmc_eig at 1 % relative s.e. on this model, quoted (not run here)
 
 
 def linear_gaussian_model(design, y=None):
@@ -52,6 +62,43 @@ def _nmc_bias_coefficient(design: np.ndarray) -> float:
     c = np.linalg.inv(a) - np.linalg.inv(s)
     ratio = 2 ** (-k / 2) * np.sqrt(np.linalg.det(s) / np.linalg.det(a) / np.linalg.det(c))
     return float(ratio - 1.0) / 2.0
+
+
+def _nmc_floors(key, design, num_outer: int, num_inner: int) -> tuple[dict, dict]:
+    """Timings (``timeit`` dicts) of the bare NMC computation: on pre-drawn samples (the
+    fastest of a few block sizes), and with the draws inside the jitted expression. The pool's
+    means are laid out ``[K, M]`` and the sum over the K measurements written out, so the inner
+    loop runs along the pool (the fastest form found)."""
+    sds = jnp.asarray(PRIOR_SDS)
+    num_meas = design.shape[0]
+    const = -0.5 * num_meas * math.log(2 * math.pi)
+
+    def estimate(theta, y, pool, batch):
+        means = (pool @ design.T).T  # [K, M]
+        ll_outer = const - 0.5 * jnp.sum((y - theta @ design.T) ** 2, -1)
+
+        def log_marginal(y_n):
+            sq = sum((y_n[j] - means[j]) ** 2 for j in range(num_meas))
+            return logsumexp(const - 0.5 * sq) - math.log(num_inner)
+
+        return jnp.mean(ll_outer - jax.lax.map(log_marginal, y, batch_size=batch))
+
+    def draws(k):
+        k_theta, k_noise, k_pool = jax.random.split(k, 3)
+        theta = jax.random.normal(k_theta, (num_outer, 2)) * sds
+        y = theta @ design.T + jax.random.normal(k_noise, (num_outer, num_meas))
+        return theta, y, jax.random.normal(k_pool, (num_inner, 2)) * sds
+
+    theta, y, pool = draws(key)
+    best, best_batch = None, 1
+    for block in (2**16, 2**17, 2**18, 2**19):
+        batch = max(1, min(num_outer, block // num_inner))
+        fn = jax.jit(lambda t, yy, p, b=batch: estimate(t, yy, p, b))
+        t = timeit(fn, theta, y, pool, repeat=20)
+        if best is None or t["median_s"] < best["median_s"]:
+            best, best_batch = t, batch
+    sampled = jax.jit(lambda k: estimate(*draws(k), best_batch))
+    return best, timeit(sampled, key, repeat=20)
 
 
 def main() -> None:
@@ -109,8 +156,9 @@ def main() -> None:
     # Poisson sensor: exact sum over counts (C chosen from the 1e-6 tail bound).
     poisson = Scenario(scenario.plume, PoissonSensor(dt=100.0), scenario.prior)
     res = info.expected_information_gain(key_eig, belief, poisson, candidates)
-    rate = float(info.eig._max_rate(belief, poisson, candidates[:, None]))
-    num_counts = info.eig._poisson_max_count(rate, info.POISSON_TAIL_EPS) + 1
+    max_mean = float(jnp.max(means0))
+    rate = float(poisson.sensor.rate(max_mean))
+    num_counts = poisson.sensor.outcome_support(max_mean, info.POISSON_TAIL_EPS)
     num_counts = -(-num_counts // 8) * 8
     eig_p = jax.jit(lambda b, c: info.expected_information_gain(
         key_eig, b, poisson, c, max_count=num_counts - 1))
@@ -133,13 +181,14 @@ def main() -> None:
     exact = float(info.linear_gaussian_eig(jnp.diag(jnp.asarray(PRIOR_SDS) ** 2), design, 1.0))
     target_se = 0.01 * exact
     num_inner = int(math.ceil(_nmc_bias_coefficient(np.asarray(DESIGN)) / (0.25 * target_se)))
-    pilot_outer = 1000
+    pilot_outer = 20_000  # the per-term s.d. to ~0.5 %, so num_outer is stable across keys
     pilot = info.nmc_eig(key_nmc, linear_gaussian_model, design, pilot_outer, num_inner)
     term_sd = float(pilot.stderr) * math.sqrt(pilot_outer)
     num_outer = int(math.ceil((term_sd / target_se) ** 2 / 100.0)) * 100
     nmc = lambda k: info.nmc_eig(k, linear_gaussian_model, design, num_outer, num_inner)
-    t_nmc = timeit(nmc, key_nmc, repeat=3, warmup=1)
+    t_nmc = timeit(nmc, key_nmc, repeat=20)
     res = nmc(key_nmc)
+    floor_nmc, floor_nmc_sampling = _nmc_floors(key_nmc, design, num_outer, num_inner)
     figures.update({
         "nmc_exact_eig": exact,
         "nmc_eig": float(res.eig),
@@ -148,6 +197,15 @@ def main() -> None:
         "nmc_num_outer": num_outer,
         "nmc_num_inner": num_inner,
         "nmc_ms": 1e3 * t_nmc["median_s"],
+        "nmc_min_ms": 1e3 * t_nmc["min_s"],
+        "nmc_floor_ms": 1e3 * floor_nmc["median_s"],
+        "nmc_floor_min_ms": 1e3 * floor_nmc["min_s"],
+        "nmc_floor_with_sampling_ms": 1e3 * floor_nmc_sampling["median_s"],
+        "nmc_over_floor": t_nmc["median_s"] / floor_nmc["median_s"],
+        "nmc_over_floor_min": t_nmc["min_s"] / floor_nmc["min_s"],
+        "nmc_target_ms": 140.0,
+        "nmc_pyro_s_quoted": PYRO_NMC_S,
+        "pyro_over_nmc": PYRO_NMC_S / t_nmc["median_s"],
     })
     figures["dtype"] = str(np.dtype(jnp.result_type(float)))
     emit("information", figures)

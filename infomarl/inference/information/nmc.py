@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from contextlib import nullcontext
 from functools import partial
 from types import MethodType
 
@@ -10,8 +11,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpyro
+import numpyro.distributions as dist
 from jax.scipy.special import logsumexp
 from numpyro import handlers
+from numpyro.distributions import constraints
 
 from infomarl._validation import as_float_array, check_finite, check_positive_int
 from infomarl.inference.information._samples import check_cov
@@ -20,8 +23,10 @@ from infomarl.types import Array, ArrayLike, PRNGKey
 
 __all__ = ["nmc_eig", "linear_gaussian_eig"]
 
-# Outer samples per vectorised block of nmc_eig.
-_NMC_CHUNK = 64
+# Likelihoods per vectorised block of nmc_eig (outer samples x the inner pool).
+_BLOCK = 2**18
+# Observation sites with at most this many elements are summed by separate slices.
+_UNROLL = 16
 
 
 def _latent_sites(model, design, observation_site: str) -> list[str]:
@@ -37,45 +42,70 @@ def _latent_sites(model, design, observation_site: str) -> list[str]:
             if s["type"] == "sample" and not s["is_observed"] and n != observation_site]
 
 
+def _sum_small(x: Array) -> Array:
+    """The sum of all elements of ``x``, as ``x[0] + x[1] + ...`` when there are few.
+
+    Under the batching of :func:`_nmc` a sum over a short event axis becomes a reduction over
+    a minor axis of length ``K``, which XLA's CPU backend does not vectorise (8x slower on the
+    linear-Gaussian case); separate slices keep the inner loop running along the batch.
+    """
+    flat = jnp.reshape(x, (-1,))
+    if flat.shape[0] > _UNROLL:
+        return jnp.sum(flat)
+    total = flat[0]
+    for i in range(1, flat.shape[0]):
+        total = total + flat[i]
+    return total
+
+
 def _obs_log_prob(model, design, latents: dict, y: Array, observation_site: str) -> Array:
-    """``log p(y | latents, design)`` of the observation site (summed over its elements)."""
+    """``log p(y | latents, design)`` of the observation site (summed over its elements).
+
+    ``y`` must be a draw of the model's observation site: its elementwise support check is
+    skipped where the support is parameter-free (it holds for every draw), which saves a
+    select on every likelihood of the ``N x M`` table.
+    """
     conditioned = handlers.condition(handlers.substitute(model, data=latents),
                                      data={observation_site: y})
     tr = handlers.trace(handlers.seed(conditioned, rng_seed=0)).get_trace(design)
     site = tr[observation_site]
-    lp = jnp.sum(site["fn"].log_prob(site["value"]))
+    fn = site["fn"]
+    while isinstance(fn, dist.Independent):  # its event sum is taken by _sum_small
+        fn = fn.base_dist
+    check_support = not isinstance(fn.support, constraints.ParameterFreeConstraint)
+    with numpyro.validation_enabled(check_support) if not check_support else nullcontext():
+        lp = _sum_small(fn.log_prob(site["value"]))
     return lp if site.get("scale") is None else site["scale"] * lp
 
 
-@partial(jax.jit, static_argnames=("func", "num_outer", "num_inner", "observation_site",
-                                   "latents"))
-def _nmc(key, owner, design, func, num_outer, num_inner, observation_site, latents):
+def _chunk_size(num_outer: int, num_inner: int) -> int:
+    """Outer samples per block: a working set of about ``_BLOCK`` likelihoods (1 MB)."""
+    return max(1, min(num_outer, _BLOCK // num_inner))
+
+
+@partial(jax.jit, static_argnames=("func", "num_outer", "num_inner", "observation_site"))
+def _nmc(key, owner, design, func, num_outer, num_inner, observation_site):
     model = owner if func is None else func if owner is None else partial(func, owner)
+    latents = _latent_sites(model, design, observation_site)  # at trace time: static
     key_outer, key_inner = jax.random.split(key)
-    # Outer samples in equal chunks (the last padded, its extra terms dropped): one loop body,
-    # a bounded working set of chunk x num_inner inner draws.
-    chunk = min(num_outer, _NMC_CHUNK)
-    num_chunks = -(-num_outer // chunk)
-    sites = (*latents, observation_site)
-    outer = numpyro.infer.Predictive(model, num_samples=num_chunks * chunk,
-                                     return_sites=list(sites), parallel=True)(key_outer, design)
-    inner_keys = jax.random.split(key_inner, num_chunks * chunk)
-    prior = numpyro.infer.Predictive(model, num_samples=num_inner, return_sites=list(latents),
-                                     parallel=True)
+    outer = numpyro.infer.Predictive(model, num_samples=num_outer,
+                                     return_sites=[*latents, observation_site],
+                                     parallel=True)(key_outer, design)
+    # One pool of M prior draws for every outer sample (see nmc_eig).
+    inner = numpyro.infer.Predictive(model, num_samples=num_inner, return_sites=latents,
+                                     parallel=True)(key_inner, design)
     log_prob = partial(_obs_log_prob, model, design, observation_site=observation_site)
+    y = outer[observation_site]
+    ll_outer = jax.vmap(log_prob)({n: outer[n] for n in latents}, y)  # [N]
 
-    def one(args):
-        k, sample = args
-        y = sample[observation_site]
-        theta = {n: sample[n] for n in latents}
-        inner = prior(k, design)
-        ll_outer = log_prob(theta, y)
-        ll_inner = jax.vmap(lambda t: log_prob(t, y))(inner)
-        return ll_outer - (logsumexp(ll_inner) - math.log(num_inner))
+    def log_marginal(y_n):
+        # vmap over the pool with y_n fixed: whatever depends on theta only (the model's mean
+        # signal, noise scale, ...) is batched over M alone, and the outer map over y reuses
+        # it, so the N x M table costs about the likelihood's arithmetic.
+        return logsumexp(jax.vmap(lambda t: log_prob(t, y_n))(inner)) - math.log(num_inner)
 
-    blocks = jax.tree.map(lambda a: a.reshape(num_chunks, chunk, *a.shape[1:]),
-                          (inner_keys, outer))
-    terms = jax.lax.map(jax.vmap(one), blocks).reshape(-1)[:num_outer]
+    terms = ll_outer - jax.lax.map(log_marginal, y,
+                                   batch_size=_chunk_size(num_outer, num_inner))
     eig = jnp.mean(terms)
     stderr = jnp.std(terms, ddof=1) / math.sqrt(num_outer) if num_outer > 1 else jnp.inf
     return EIGResult(eig, jnp.asarray(stderr, eig.dtype), jnp.zeros_like(eig))
@@ -85,18 +115,32 @@ def nmc_eig(key: PRNGKey, model, design, num_outer: int, num_inner: int,
             observation_site: str = "obs") -> EIGResult:
     """Nested Monte Carlo EIG (nats) of a design, for any numpyro model.
 
-    ``EIG ~ 1/N sum_n [log p(y_n | theta_n, d) - log (1/M) sum_m p(y_n | theta_nm, d)]`` with
-    ``(theta_n, y_n)`` drawn from the prior predictive and ``M`` fresh prior draws
-    ``theta_nm`` per outer sample (Rainforth et al. 2018, "On nesting Monte Carlo
-    estimators"). Sampling uses ``numpyro.infer.Predictive``; the likelihood of the observation
-    site is read from the model with ``numpyro.handlers`` (``substitute`` the latents,
-    ``condition`` the observation, ``trace``), so masks and scales in the model apply.
+    ``EIG ~ 1/N sum_n [log p(y_n | theta_n, d) - log (1/M) sum_m p(y_n | theta'_m, d)]`` with
+    ``(theta_n, y_n)`` drawn from the prior predictive and ``theta'_m`` ``M`` further prior
+    draws (Rainforth et al. 2018, "On nesting Monte Carlo estimators"). Sampling uses
+    ``numpyro.infer.Predictive``; the likelihood of the observation site is read from the model
+    with ``numpyro.handlers`` (``substitute`` the latents, ``condition`` the observation,
+    ``trace``), so masks and scales in the model apply.
+
+    One pool of inner draws serves every outer sample (as pyro's ``nmc_eig`` with
+    ``independent_priors=True``): ``N + M`` prior draws instead of ``N (M + 1)``, and the
+    ``N x M`` likelihood table is one batched computation in which whatever depends on
+    ``theta'_m`` alone is computed once per draw. The pool makes the outer terms dependent, but
+    its first-order effect on their average vanishes (``E_y[p(y | theta') / p(y)] = 1`` for every
+    ``theta'``), leaving ``O(1/(N M))`` on top of the outer variance: ``stderr``, the sample
+    standard deviation of the terms over ``sqrt(N)``, stays the standard error (on the
+    linear-Gaussian case the spread of 200 estimates at ``N = 1000``, ``M = 200`` was 0.037
+    against a mean ``stderr`` of 0.039).
 
     Bias: the inner log-mean is biased low by Jensen's inequality, so the estimate is biased
     *high*, by ``E_y[Var_theta p(y | theta) / (2 M p(y)^2)] + O(1/M^2)``, i.e. ``O(1/M)``; the
     returned ``stderr`` (of the outer average, ``O(1/sqrt(N))``) does not include it. Balance
     the two with ``M`` of order ``sqrt(N)`` or more; for an unbiased estimate of a particle
     belief's EIG use :func:`expected_information_gain`.
+
+    Cost: ``N M`` likelihood evaluations in blocks of about ``2^18``, one cached jitted
+    function (compiled once per model, sizes and design shape; the model's sites are read at
+    compile time); it may be called under the user's own ``jit``.
 
     Args:
         key: PRNG key.
@@ -107,7 +151,7 @@ def nmc_eig(key: PRNGKey, model, design, num_outer: int, num_inner: int,
             each distinct one is compiled once.
         design: the design, passed to ``model`` as its first argument (array or pytree).
         num_outer: ``N``, outer prior-predictive samples (> 0).
-        num_inner: ``M``, inner prior samples per outer sample (> 0).
+        num_inner: ``M``, inner prior samples, shared by the outer samples (> 0).
         observation_site: name of the observed sample site.
 
     Returns:
@@ -133,8 +177,7 @@ def nmc_eig(key: PRNGKey, model, design, num_outer: int, num_inner: int,
         except TypeError as err:
             raise TypeError("`model` must be hashable: a function, a functools.partial of "
                             "hashable arguments, or an equinox Module or method of one") from err
-    latents = tuple(_latent_sites(model, design, observation_site))
-    return _nmc(key, owner, design, func, num_outer, num_inner, observation_site, latents)
+    return _nmc(key, owner, design, func, num_outer, num_inner, observation_site)
 
 
 def linear_gaussian_eig(prior_cov: ArrayLike, design: ArrayLike, noise_cov: ArrayLike) -> Array:
