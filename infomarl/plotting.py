@@ -1,17 +1,31 @@
-"""Matplotlib figures (a leaf module: nothing of infomarl imports it but the top layers)."""
+"""Matplotlib figures (a leaf module: nothing of infomarl imports it but the top layers).
+
+Figures are built with matplotlib's object API (``matplotlib.figure.Figure``) and written
+with its own canvas, so plotting here never touches pyplot's state or switches the user's
+backend, and works headless.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")  # headless by default; a user's interactive backend is set before import
+__all__ = ["plot_filter_run", "plot_localization", "posterior_histogram2d", "posterior_kde2d",
+           "plot_learning_curves", "new_figure"]
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 
-__all__ = ["plot_filter_run", "plot_localization", "posterior_histogram2d", "plot_learning_curves"]
+def new_figure(nrows: int = 1, ncols: int = 1, **kwargs):
+    """``(fig, axes)`` like ``plt.subplots``, without pyplot (no global state, no backend)."""
+    fig = Figure(**kwargs)
+    axes = fig.subplots(nrows, ncols)
+    return fig, axes
+
+
+def _cmap(name: str):
+    return matplotlib.colormaps[name]
 
 
 def posterior_histogram2d(xy: np.ndarray, weights: np.ndarray, bounds: np.ndarray,
@@ -30,6 +44,48 @@ def posterior_histogram2d(xy: np.ndarray, weights: np.ndarray, bounds: np.ndarra
     h, xe, ye = np.histogram2d(xy[:, 0], xy[:, 1], bins=bins, range=bounds, weights=weights)
     h = h.T
     return h / max(h.max(), 1e-300), xe, ye
+
+
+def posterior_kde2d(xy: np.ndarray, weights: np.ndarray, bounds: np.ndarray,
+                    bins: int = 200, min_bandwidth: float | None = None,
+                    max_points: int = 2000) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted Gaussian kernel density of particle positions on a grid, normalized to a
+    maximum of 1 — visible at any concentration of the posterior.
+
+    The kernel is Scott's bandwidth (``ESS^(-1/6)`` times the weighted covariance) but at
+    least ``min_bandwidth`` m per axis (default: 1.5 grid cells), so a posterior narrower than
+    a pixel still shows as a spot.
+
+    Args:
+        xy: ``[N, 2]`` particle positions (m).
+        weights: ``[N]`` weights (normalized here).
+        bounds: ``[[x_lo, x_hi], [y_lo, y_hi]]`` (m).
+        bins: grid cells per axis.
+        min_bandwidth: smallest kernel s.d. (m).
+        max_points: particles of largest weight used (bounds the cost).
+
+    Returns:
+        ``(density[bins, bins], x_centres, y_centres)`` with ``density`` indexed ``[y, x]``.
+    """
+    bounds = np.asarray(bounds, float)
+    w = np.asarray(weights, float)
+    w = w / w.sum()
+    xy = np.asarray(xy, float)
+    if w.size > max_points:
+        top = np.argsort(w)[-max_points:]
+        xy, w = xy[top], w[top] / w[top].sum()
+    mean = w @ xy
+    cov = (xy - mean).T @ ((xy - mean) * w[:, None])
+    ess = 1.0 / np.sum(w ** 2)
+    cell = (bounds[:, 1] - bounds[:, 0]) / bins
+    floor = 1.5 * cell if min_bandwidth is None else np.full(2, float(min_bandwidth))
+    sd = np.maximum(np.sqrt(np.maximum(np.diag(cov), 0.0)) * ess ** (-1.0 / 6.0), floor)
+    xc = np.linspace(bounds[0, 0] + cell[0] / 2, bounds[0, 1] - cell[0] / 2, bins)
+    yc = np.linspace(bounds[1, 0] + cell[1] / 2, bounds[1, 1] - cell[1] / 2, bins)
+    kx = np.exp(-0.5 * ((xc[None, :] - xy[:, :1]) / sd[0]) ** 2)  # [N, bins]
+    ky = np.exp(-0.5 * ((yc[None, :] - xy[:, 1:]) / sd[1]) ** 2)
+    dens = (ky * w[:, None]).T @ kx  # [y, x]
+    return dens / max(dens.max(), 1e-300), xc, yc
 
 
 def plot_filter_run(path: str | Path, *, bounds, field, track, values, particles, weights,
@@ -55,7 +111,7 @@ def plot_filter_run(path: str | Path, *, bounds, field, track, values, particles
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     bounds = np.asarray(bounds)
-    fig, axes = plt.subplots(1, 3, figsize=(16, 5), constrained_layout=True)
+    fig, axes = new_figure(1, 3, figsize=(16, 5), constrained_layout=True)
     ax = axes[0]
     gx, gy, c = field
     ax.contour(gx, gy, c, levels=np.quantile(c[c > 0], [0.5, 0.9, 0.99]) if np.any(c > 0)
@@ -96,7 +152,6 @@ def plot_filter_run(path: str | Path, *, bounds, field, track, values, particles
     if title:
         fig.suptitle(title)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 
@@ -104,9 +159,11 @@ def plot_localization(path, *, bounds, runs: dict, track_policy: str, particles,
                       truth, noise_std) -> Path:
     """The four-panel localization figure.
 
-    Panels: (1) the domain with each agent's measurement track (``track_policy``), the
-    normalized posterior of the source location of agent 0 at the last step as shading, and
-    the true source as a black X; (2) each agent's concentration history with the 1-sigma
+    Panels: (1) the domain with each agent's track and measurement locations
+    (``track_policy``), the normalized posterior of the source location of agent 0 at the last
+    step as shading (a kernel density with a bandwidth floor of 1.5 grid cells, so it shows
+    at any concentration; contours at 10 % and 50 % of the peak), and the true source as a
+    black X; (2) each agent's concentration history with the 1-sigma
     noise band (dashed); (3) the team's information gain per step (nats) for every policy;
     (4) the cumulative information gain, log scale.
 
@@ -124,19 +181,24 @@ def plot_localization(path, *, bounds, runs: dict, track_policy: str, particles,
     path.parent.mkdir(parents=True, exist_ok=True)
     bounds = np.asarray(bounds)
     run = runs[track_policy]
-    fig, axes = plt.subplots(2, 2, figsize=(13, 10), constrained_layout=True)
+    fig, axes = new_figure(2, 2, figsize=(13, 10), constrained_layout=True)
     ax = axes[0, 0]
-    dens, xe, ye = posterior_histogram2d(particles[:, :2], weights, bounds, bins=100)
-    ax.pcolormesh(xe, ye, np.ma.masked_less_equal(dens, 1e-3), cmap="Greys", vmin=0, vmax=1)
+    dens, xc, yc = posterior_kde2d(particles[:, :2], weights, bounds)
+    ax.pcolormesh(xc, yc, np.ma.masked_less_equal(dens, 1e-3), cmap="Greys", vmin=0, vmax=1,
+                  shading="nearest")
+    ax.contour(xc, yc, dens, levels=[0.1, 0.5], colors="k", linewidths=0.6, alpha=0.7)
     pos = run["positions"]
-    colors = plt.get_cmap("tab10")
+    colors = _cmap("tab10")
     for a in range(pos.shape[1]):
-        ax.plot(pos[:, a, 0], pos[:, a, 1], "-", color=colors(a), lw=1.2, label=f"agent {a}")
+        ax.plot(pos[:, a, 0], pos[:, a, 1], "-", color=colors(a), lw=1.0, label=f"agent {a}")
+        ax.plot(pos[1:, a, 0], pos[1:, a, 1], ".", color=colors(a), ms=2.5)
         ax.plot(pos[0, a, 0], pos[0, a, 1], "o", color=colors(a), ms=5)
         ax.annotate(str(a), pos[-1, a], color=colors(a), fontsize=9, weight="bold")
     ax.plot(*truth, "kx", ms=12, mew=3, label="true source")
     ax.set(xlim=bounds[0], ylim=bounds[1], aspect="equal", xlabel="x (m)", ylabel="y (m)",
-           title=f"measurement tracks ({track_policy}) and final posterior")
+           title=f"tracks and measurements ({track_policy}); shading: agent 0's final "
+                 "posterior (normalized)")
+    ax.title.set_fontsize(9)
     ax.legend(fontsize=8, loc="lower left")
 
     ax = axes[0, 1]
@@ -164,7 +226,6 @@ def plot_localization(path, *, bounds, runs: dict, track_policy: str, particles,
                title="cumulative information gain (log scale)")
     ax_cum.legend()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 
@@ -184,7 +245,7 @@ def plot_learning_curves(path: str | Path, curves: dict, *, title: str = "",
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = new_figure(figsize=(6, 4))
     for label, (steps, returns) in curves.items():
         steps = np.asarray(steps, float)
         r = np.atleast_2d(np.asarray(returns, float))
@@ -203,5 +264,4 @@ def plot_learning_curves(path: str | Path, curves: dict, *, title: str = "",
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path

@@ -13,7 +13,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from infomarl.inference import particle_filter
-from infomarl.plumes import GaussianPlume, GaussianSensor, Scenario, SourceParams, SourcePrior
+from infomarl.plumes import SourceParams
+from infomarl.plumes.scenarios import default_scenario
 
 __all__ = ["DemoConfig", "default_scenario", "lawnmower", "run_demo"]
 
@@ -37,20 +38,6 @@ class DemoConfig:
     source: tuple[float, float, float] = (30.0, 55.0, 0.5)
     out: str = "results"
     progress: bool = True
-
-
-def default_scenario() -> Scenario:
-    """A 100 m x 100 m domain, 3 m/s wind towards +x, class C (slightly unstable), rural.
-
-    The sensor reads concentration (g/m^3) with a 1 mg/m^3 noise floor and 10 % relative
-    noise; the prior is uniform over the domain with ``log_rate ~ N(0, 1)`` (log g/s).
-    """
-    return Scenario(
-        GaussianPlume(wind_speed=3.0, wind_direction=0.0, stability="C", release_height=2.0,
-                      sensor_height=1.5),
-        GaussianSensor(sigma=1e-3, relative=0.1),
-        SourcePrior(((0.0, 100.0), (0.0, 100.0)), log_rate_mean=0.0, log_rate_std=1.0),
-    )
 
 
 def lawnmower(num_steps: int, bounds=((0.0, 100.0), (0.0, 100.0)),

@@ -13,20 +13,23 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from infomarl.envs.plume_search import PlumeSearch
-from infomarl.experiments.demo import default_scenario
+from infomarl.plumes.scenarios import SCENARIOS, NamedScenario, get_scenario
 from infomarl.plumes.source import SourceParams
 from infomarl.policies.heuristics import (
     Heuristic,
+    check_plan,
     cost_weight_motion,
     info_gain_motion,
     random_motion,
     team_actions_dict,
 )
 
-__all__ = ["LocalizeConfig", "POLICIES", "make_policy", "make_advance", "run_policy",
-           "run_localize", "sample_release", "summarize"]
+__all__ = ["LocalizeConfig", "POLICIES", "make_policy", "make_env", "make_advance", "run_policy",
+           "run_localize", "sample_release", "summarize", "density_at"]
 
 POLICIES = ("info", "cost", "random")
+RECORDS = ("positions", "measurements", "information_gain", "estimate_error", "distance",
+           "messages", "above_background")
 
 
 def make_policy(name: str) -> Heuristic:
@@ -46,11 +49,13 @@ class LocalizeConfig:
 
     Attributes:
         num_agents: agents in the team.
-        num_steps: steps per run.
+        num_steps: steps per run (exactly this many are run).
         policies: which policies to run (subset of :data:`POLICIES`).
         seed: seed of the release, the agents' filters and the policies.
         num_particles: particles per agent.
         communication: ``"full"``, ``"range"`` or ``"none"``.
+        scenario: a named scenario (:data:`infomarl.plumes.scenarios.SCENARIOS`).
+        message_loss: probability a message is lost.
         out: output folder (must not be an existing file).
         progress: show a progress bar.
         chunk: steps per jitted call (the progress bar's granularity).
@@ -62,6 +67,8 @@ class LocalizeConfig:
     seed: int = 0
     num_particles: int = 1024
     communication: str = "full"
+    scenario: str = "default"
+    message_loss: float = 0.0
     out: str = "results"
     progress: bool = True
     chunk: int = 25
@@ -75,36 +82,63 @@ def _check_out(out) -> Path:
     return path
 
 
-def make_advance(env: PlumeSearch, policy: Heuristic, chunk: int):
-    """A jitted ``advance(key, state) -> (state, records)`` running ``chunk`` steps of a policy.
+def make_env(named: NamedScenario | str, num_agents: int, num_steps: int, *,
+             num_particles: int = 1024, communication: str = "full",
+             message_loss: float = 0.0, **kwargs) -> PlumeSearch:
+    """The ``PlumeSearch`` of a named scenario (its start layout, speed and radio range)."""
+    named = get_scenario(named) if isinstance(named, str) else named
+    return PlumeSearch(named.scenario, num_agents, num_steps, num_particles=num_particles,
+                       communication=communication, comm_range=named.comm_range,
+                       message_loss=message_loss, max_speed=named.max_speed,
+                       start=named.start, **kwargs)
 
-    Build it once per (env, policy) and reuse it across seeds: it compiles on the first call.
+
+def make_advance(env: PlumeSearch, policy: Heuristic, chunk: int):
+    """A jitted ``advance(key, state, num_valid) -> (state, records)`` running up to ``chunk``
+    steps of a policy (the first ``num_valid`` of them; the rest leave the state as it is).
+
+    The policy sees only ``env.agent_views(state)``; the targets it announces go to the env,
+    which delivers them over the graph and counts them as messages. Build it once per
+    (env, policy) and reuse it across seeds: it compiles on the first call.
     """
 
     @jax.jit
-    def advance(key, state):
-        def body(state, k):
+    def advance(key, state, num_valid):
+        def one(state, k):
             key_act, key_step = jax.random.split(k)
-            actions = policy.act(key_act, env, state)
-            _, state, _, _, info = env.step_env(key_step, state, team_actions_dict(env, actions))
+            plan = check_plan(policy.plan(key_act, env.agent_views(state)), env.n_agents,
+                              f"policy {policy.name!r}")
+            _, state, _, _, info = env.step_env(key_step, state,
+                                                team_actions_dict(env, plan.actions),
+                                                targets=plan.targets)
             return state, (state.positions, state.last_measurement, info["information_gain"],
-                           info["estimate_error"], info["distance"])
+                           info["estimate_error"], info["distance"], info["messages"],
+                           info["above_background"])
 
-        return jax.lax.scan(body, state, jax.random.split(key, chunk))
+        def body(state, xs):
+            i, k = xs
+            new, rec = one(state, k)
+            keep = i < num_valid
+            state = jax.tree.map(lambda a, b: jnp.where(keep, a, b), new, state)
+            return state, rec
+
+        return jax.lax.scan(body, state, (jnp.arange(chunk), jax.random.split(key, chunk)))
 
     return advance
 
 
 def run_policy(key, env: PlumeSearch, policy: Heuristic, source: SourceParams,
                num_steps: int, chunk: int = 25, progress=None, advance=None) -> dict:
-    """Run one policy for ``num_steps`` from ``env.reset(key, source)``.
+    """Run one policy for exactly ``num_steps`` from ``env.reset(key, source)``.
 
     Args:
         advance: a :func:`make_advance` function to reuse (built here when ``None``).
 
     Returns numpy arrays: ``positions [T + 1, A, 2]``, ``measurements [T, A]``,
-    ``information_gain [T, A]``, ``estimate_error [T, A]``, ``distance [T, A]``, the final
-    ``state`` and ``compile_s`` / ``run_s`` timings (``compile_s`` includes the first chunk).
+    ``information_gain [T, A]``, ``estimate_error [T, A]``, ``distance [T, A]``,
+    ``messages [T, A]`` (cumulative), ``above_background [T, A]``, the final ``state``
+    (after exactly ``T`` steps) and ``compile_s`` / ``run_s`` timings (``compile_s``
+    includes the first chunk).
     """
     key_reset, key_run = jax.random.split(key)
     _, state = env.reset(key_reset, source)
@@ -114,43 +148,89 @@ def run_policy(key, env: PlumeSearch, policy: Heuristic, source: SourceParams,
 
     records, start = [], time.perf_counter()
     compile_s = None
-    keys = jax.random.split(key_run, -(-num_steps // chunk))
-    for k in keys:
-        state, rec = advance(k, state)
+    num_chunks = -(-num_steps // chunk)
+    for c, k in enumerate(jax.random.split(key_run, num_chunks)):
+        valid = min(chunk, num_steps - c * chunk)
+        state, rec = advance(k, state, jnp.int32(valid))
         jax.block_until_ready(rec)
         if compile_s is None:
             compile_s = time.perf_counter() - start
-        records.append(rec)
+        records.append([np.asarray(r)[:valid] for r in rec])
         if progress is not None:
-            progress.update(chunk)
+            progress.update(valid)
     run_s = time.perf_counter() - start - compile_s
-    cat = [np.concatenate([np.asarray(r[i]) for r in records])[:num_steps] for i in range(5)]
-    return {"positions": np.concatenate([positions0, cat[0]]), "measurements": cat[1],
-            "information_gain": cat[2], "estimate_error": cat[3], "distance": cat[4],
-            "state": state, "compile_s": compile_s, "run_s": run_s}
+    cat = {name: np.concatenate([r[i] for r in records])
+           for i, name in enumerate(RECORDS)}
+    cat["positions"] = np.concatenate([positions0, cat["positions"]])
+    return cat | {"state": state, "compile_s": compile_s, "run_s": run_s}
 
 
-def summarize(run: dict, threshold_m: float = 5.0) -> dict:
-    """Per-policy figures of a run (team = mean over agents of each agent's figures)."""
+def density_at(xy: np.ndarray, weights: np.ndarray, point: np.ndarray) -> float:
+    """Weighted Gaussian kernel density (per m^2) of particle positions ``xy[N, 2]`` at
+    ``point[2]``: Scott's bandwidth ``ESS^(-1/6)`` times the weighted covariance."""
+    w = np.asarray(weights, float)
+    w = w / w.sum()
+    xy = np.asarray(xy, float)
+    mean = w @ xy
+    cov = (xy - mean).T @ ((xy - mean) * w[:, None]) + 1e-9 * np.eye(2)
+    ess = 1.0 / np.sum(w ** 2)
+    h2 = ess ** (-2.0 / 6.0) * cov
+    inv = np.linalg.inv(h2)
+    d = np.asarray(point, float) - xy
+    quad = np.einsum("ni,ij,nj->n", d, inv, d)
+    norm = 2 * np.pi * np.sqrt(np.linalg.det(h2))
+    return float(np.sum(w * np.exp(-0.5 * quad)) / norm)
+
+
+def summarize(run: dict, threshold_m: float = 5.0, source: SourceParams | None = None) -> dict:
+    """Per-policy figures of a run (team = sum or mean over agents, as named).
+
+    With ``source``, also the final posterior entropy (nats, k-NN estimate of each agent's
+    3-D belief, mean over agents) and the posterior density at the true source position
+    (per m^2, kernel estimate, mean over agents).
+    """
+    from infomarl.inference.information import entropy
+
     gain = run["information_gain"].sum(axis=1)  # team gain per step (nats)
     err = run["estimate_error"].mean(axis=1)
     below = np.nonzero(err < threshold_m)[0]
-    return {
+    out = {
         "cumulative_information_gain_nats": float(gain.sum()),
+        "mean_step_information_gain_last100_nats": float(gain[-100:].mean()),
         "final_estimate_error_m": float(err[-1]),
         "steps_to_error_below_5m": int(below[0]) + 1 if below.size else None,
         "distance_travelled_m": float(run["distance"][-1].sum()),
+        "messages": int(run["messages"][-1].sum()),
+        "fraction_above_background": float(run["above_background"].mean()),
         "compile_s": run["compile_s"],
         "run_s": run["run_s"],
     }
+    if source is not None:
+        beliefs = run["state"].filters.belief
+        num = beliefs.log_weights.shape[0]
+        ents, dens = [], []
+        for a in range(num):
+            b = jax.tree.map(lambda v, a=a: v[a], beliefs)
+            ents.append(float(entropy(b)))
+            dens.append(density_at(np.asarray(b.array())[:, :2], np.asarray(b.weights()),
+                                   np.array([float(source.x), float(source.y)])))
+        out["final_entropy_nats"] = float(np.mean(ents))
+        out["density_at_source_per_m2"] = float(np.mean(dens))
+    return out
 
 
-def sample_release(key, scenario) -> SourceParams:
-    """A release in the upwind part of the default domain (x in [10, 60] m, y in [20, 80] m,
-    ``log_rate`` within 0.5 of the prior mean), so that there is a plume inside the domain."""
+def sample_release(key, named: NamedScenario | None = None) -> SourceParams:
+    """A release drawn uniformly from the named scenario's ``release_box`` (default:
+    ``"default"``'s x in [10, 60] m, y in [20, 80] m), ``log_rate`` within 0.5 of the prior
+    mean, so that there is a plume inside the domain."""
+    named = get_scenario("default") if named is None else named
+    if not isinstance(named, NamedScenario):
+        raise TypeError("`named` must be a NamedScenario (see plumes.scenarios.get_scenario)")
+    (x0, x1), (y0, y1) = named.release_box
     u = jax.random.uniform(key, (3,))
-    return SourceParams(10.0 + 50.0 * u[0], 20.0 + 60.0 * u[1],
-                        scenario.prior.log_rate_mean + 0.5 * (2 * u[2] - 1))
+    prior = named.scenario.prior
+    return SourceParams(x0 + (x1 - x0) * u[0], y0 + (y1 - y0) * u[1],
+                        prior.log_rate_mean + 0.5 * (2 * u[2] - 1))
 
 
 def run_localize(config: LocalizeConfig = LocalizeConfig()) -> dict:
@@ -164,12 +244,16 @@ def run_localize(config: LocalizeConfig = LocalizeConfig()) -> dict:
     out = _check_out(config.out)
     for p in config.policies:
         make_policy(p)
-    scenario = default_scenario()
-    env = PlumeSearch(scenario, config.num_agents, config.num_steps,
-                      num_particles=config.num_particles, communication=config.communication)
+    if config.scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {config.scenario!r}; choose from {tuple(SCENARIOS)}")
+    named = get_scenario(config.scenario)
+    scenario = named.scenario
+    env = make_env(named, config.num_agents, config.num_steps,
+                   num_particles=config.num_particles, communication=config.communication,
+                   message_loss=config.message_loss)
     key = jax.random.key(config.seed)
     key_src, key_runs = jax.random.split(key)
-    source = sample_release(key_src, scenario)
+    source = sample_release(key_src, named)
     runs = {}
     total = config.num_steps * len(config.policies)
     with tqdm(total=total, desc="localize", disable=not config.progress, unit="step") as bar:
@@ -181,12 +265,14 @@ def run_localize(config: LocalizeConfig = LocalizeConfig()) -> dict:
     summary = {"config": asdict(config),
                "source": {"x": float(source.x), "y": float(source.y),
                           "log_rate": float(source.log_rate)},
-               "policies": {name: summarize(run) for name, run in runs.items()}}
+               "policies": {name: summarize(run, source=source) for name, run in runs.items()}}
     if "info" in runs and "random" in runs:
         info, rnd = summary["policies"]["info"], summary["policies"]["random"]
         summary["info_over_random_information_gain"] = (
             info["cumulative_information_gain_nats"]
             / max(rnd["cumulative_information_gain_nats"], 1e-12))
+        summary["posterior_volume_ratio_random_over_info"] = float(np.exp(
+            rnd["final_entropy_nats"] - info["final_entropy_nats"]))
     out.mkdir(parents=True, exist_ok=True)
     first = config.policies[0]
     final = runs[first]["state"]

@@ -1,6 +1,5 @@
 """PlumeSearch: the functional API, communication modes, batching, PettingZoo, bad input."""
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,7 +8,8 @@ from pettingzoo.test import parallel_api_test
 
 from infomarl.envs import MOVES, PlumeSearch
 from infomarl.envs.pettingzoo import to_pettingzoo
-from infomarl.experiments.demo import default_scenario
+from infomarl.plumes import SourceParams
+from infomarl.plumes.scenarios import default_scenario, get_scenario
 
 SCENARIO = default_scenario()
 
@@ -130,7 +130,6 @@ def test_bad_actions_raise():
     # Under jit the check runs inside the program (equinox.error_if).
     with pytest.raises(Exception, match="outside"):
         jax.block_until_ready(jax.jit(lambda s, a: env.step(jax.random.key(1), s, a))(state, bad))
-    assert isinstance(eqx, object)
 
 
 def test_pettingzoo_api_and_multi_step_determinism():
@@ -158,3 +157,91 @@ def test_pettingzoo_api_and_multi_step_determinism():
     pz.reset(seed=0)
     with pytest.raises(ValueError, match="outside"):
         pz.step({a: 42 for a in pz.agents})
+
+
+def test_views_carry_nothing_derived_from_the_source():
+    env = small_env(belief_updates=False)
+    _, state = env.reset(jax.random.key(0), SourceParams(30.0, 50.0, 0.5))
+    _, state, *_ = env.step_env(jax.random.key(1), state, west(env))
+    other = state._replace(source=SourceParams(*(jnp.asarray(v, jnp.float32)
+                                                 for v in (70.0, 20.0, -0.5))))
+    views, views_other = env.agent_views(state), env.agent_views(other)
+    for u, v in zip(jax.tree.leaves(views), jax.tree.leaves(views_other), strict=True):
+        np.testing.assert_array_equal(u, v)
+    obs, obs_other = env.get_obs(state), env.get_obs(other)
+    for agent in env.agents:
+        np.testing.assert_array_equal(obs[agent], obs_other[agent])
+    assert views.position.shape == (3, 2) and views.teammate_position.shape == (3, 3, 2)
+    one = views.agent(1)
+    np.testing.assert_array_equal(one.position, views.position[1])
+    assert one.belief.log_weights.shape == (64,)
+
+
+def test_teammates_are_known_only_through_messages():
+    env = small_env(communication="none", belief_updates=False)
+    _, state = env.reset(jax.random.key(0))
+    start = state.positions
+    for k in range(3):
+        _, state, *_ = env.step_env(jax.random.key(k), state, west(env))
+    views = env.agent_views(state)
+    # Agent 0 still "sees" teammates where they were deployed, 3 steps old; itself, now.
+    np.testing.assert_allclose(views.teammate_position[0, 1:], start[1:])
+    np.testing.assert_array_equal(views.teammate_age[0], [0, 3, 3])
+    np.testing.assert_allclose(views.teammate_position[0, 0], state.positions[0])
+
+
+def test_views_of_another_envs_state_raise():
+    _, state = small_env(num_agents=2).reset(jax.random.key(0))
+    with pytest.raises(ValueError, match="2 beliefs"):
+        small_env(num_agents=3).agent_views(state)
+    with pytest.raises(TypeError, match="PlumeSearchState"):
+        small_env().agent_views({"positions": 1})
+
+
+def test_step_controls_transmit_and_active():
+    env = small_env()
+    _, state = env.reset(jax.random.key(0))
+    transmit = jnp.array([True, False, True])
+    active = jnp.array([True, True, False])
+    _, new, rewards, _, infos = env.step_env(jax.random.key(1), state, west(env),
+                                             transmit=transmit, active=active)
+    # Agent 2 is down: it does not move, sense or receive; agent 1 senses but is silent.
+    np.testing.assert_allclose(new.positions[2], state.positions[2])
+    np.testing.assert_array_equal(new.sensed, [1, 1, 0])
+    np.testing.assert_array_equal(new.filters.log.count, [1 + 0, 1 + 1, 0])
+    np.testing.assert_array_equal(infos["measurement_messages"], [1, 0, 0])
+    assert float(rewards["agent_2"]) == 0.0
+    with pytest.raises(ValueError, match="transmit"):
+        env.step_env(jax.random.key(1), state, west(env), transmit=jnp.ones(2, bool))
+
+
+@pytest.mark.parametrize("start", ["upwind", "crosswind"])
+def test_start_layouts(start):
+    env = small_env(start=start)
+    pos = np.asarray(env.initial_positions(jax.random.key(0)))
+    if start == "upwind":  # wind towards +x: the upwind edge is x = 0
+        np.testing.assert_allclose(pos[:, 0], 5.0, atol=1e-4)
+    else:
+        np.testing.assert_allclose(pos[:, 1], 5.0, atol=1e-4)
+
+
+def test_sparse_scenario_readings_are_mostly_background():
+    named = get_scenario("sparse")
+    env = PlumeSearch(named.scenario, 5, 60, num_particles=16, belief_updates=False,
+                      start=named.start, max_speed=named.max_speed)
+    _, state = env.reset(jax.random.key(0), SourceParams(200.0, 250.0, 0.0))
+
+    def body(state, k):
+        k_act, k_step = jax.random.split(k)
+        acts = jax.random.randint(k_act, (5,), 0, len(MOVES))
+        _, state, _, _, info = env.step_env(k_step, state, dict(zip(env.agents, acts,
+                                                                     strict=True)))
+        return state, info["above_background"]
+
+    _, above = jax.jit(lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.key(1), 60))
+                       )(state)
+    # 300 readings of a random team starting upwind: the plume is far downwind, so only
+    # noise excursions above 3 sd count (P = 0.13 % each): far below half.
+    assert float(jnp.mean(above)) < 0.05
+    with pytest.raises(ValueError, match="scenario"):
+        get_scenario("dense")
