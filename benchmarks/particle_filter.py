@@ -1,10 +1,21 @@
-"""Particle-filter speed: reweight, resample-move, the likelihood floor, and peak memory.
+"""Particle-filter speed: a ``particles``-comparable run, reweighting, resample-move, the bare
+formula they are measured against, and peak memory.
 
-Float32 on the CPU, after compilation. Prints one JSON line.
+Float32 on the CPU, after compilation. Prints one JSON line. ``python -m benchmarks
+particle_filter`` runs everything; ``python benchmarks/particle_filter.py ibis`` only the
+``particles``-comparable run.
+
+The *bare formula* is the Gaussian plume and the Gaussian sensor's log-density written as one
+jitted expression (no validation, masks or guards); the *floor* every ratio below is taken
+against is the faster of it and ``Scenario.log_likelihood`` on the same 10^4 x 300 work.
+The ``particles`` library is not a dependency; the figure its IBIS needed for the same work
+on this CPU (7.37 s, 300 measurements, N = 10^4) is quoted from the issue that asked for this
+run, not measured here.
 """
 
 from __future__ import annotations
 
+import math
 import resource
 import subprocess
 import sys
@@ -14,9 +25,116 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks._common import emit, timeit
-from infomarl.experiments.demo import default_scenario
+from infomarl.experiments.demo import default_scenario, lawnmower
 from infomarl.inference import particle_filter as pf
 from infomarl.plumes import SourceParams
+from infomarl.plumes.gaussian import _BRIGGS_RURAL, _BRIGGS_URBAN, _power
+
+PARTICLES_IBIS_S = 7.37  # quoted (issue), 300 measurements, N = 1e4, same CPU class
+
+
+def bare_log_likelihood(scenario):
+    """``f(x[N], y[N], log_rate[N], xy[M, 2], obs[M]) -> [N]``: the plume + Gaussian sensor
+    log-likelihood of each source, one jitted expression with the scenario's constants folded
+    in (wind along +x as in the demo scenario, no rotation)."""
+    plume, sensor = scenario.plume, scenario.sensor
+    ay, by, az, bz, pz = (_BRIGGS_URBAN if plume.urban else _BRIGGS_RURAL)[plume.stability]
+    u, z, h = float(plume.wind_speed), float(plume.sensor_height), float(plume.release_height)
+    md, s2, r2 = float(plume.min_distance), float(sensor.sigma) ** 2, float(sensor.relative) ** 2
+
+    def one(x, y, log_rate, xy, obs):
+        d = xy[:, 0] - x
+        c = xy[:, 1] - y
+        dd = jnp.maximum(d, md)
+        inv_sy = jax.lax.rsqrt(1.0 + by * dd) * (ay * dd)
+        inv_sy = 1.0 / inv_sy
+        inv_sz = 1.0 / (az * dd * _power(1.0 + bz * dd, pz))
+        conc = (jnp.exp(log_rate - 0.5 * (c * inv_sy) ** 2 - 0.5 * ((z - h) * inv_sz) ** 2)
+                * (1.0 + jnp.exp(-2.0 * z * h * inv_sz**2)) * (inv_sy * inv_sz / (2 * math.pi * u)))
+        conc = jnp.where(d > 0, conc, 0.0)
+        var = s2 + r2 * conc**2
+        return jnp.sum(-0.5 * (obs - conc) ** 2 / var - 0.5 * jnp.log(var)) - 0.5 * len(obs) * (
+            math.log(2 * math.pi))
+
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, None)))
+
+
+def _release(scenario, num_steps):
+    xy = jnp.asarray(lawnmower(num_steps), jnp.float32)
+    y = scenario.simulate(jax.random.key(1), SourceParams(30.0, 55.0, 0.5), xy)
+    return xy, y
+
+
+def ibis_comparable(scenario, figures, n=10_000, num_steps=300, repeat=5):
+    """300 sequential measurements along a sweep, N = 10^4, one ``run`` (a ``lax.scan``)."""
+    xy, y = _release(scenario, num_steps)
+    state = pf.init(jax.random.key(2), scenario, n, num_steps)
+    bare = bare_log_likelihood(scenario)
+    p = state.belief.particles
+    t_bare = timeit(bare, p.x, p.y, p.log_rate, xy, y, repeat=20)["median_s"]
+    # Scenario.log_likelihood on the same work: the likelihood at the floor.
+    ll = jax.jit(jax.vmap(lambda q: scenario.log_likelihood(q, xy, y)))
+    t_ll = timeit(ll, p, repeat=20)["median_s"]
+    # The floor is the faster of the two (XLA fuses the library's expression at least as well
+    # as the hand-written one here), so no ratio below flatters the filter.
+    t_floor = min(t_bare, t_ll)
+    per_eval = t_floor / (n * num_steps)  # seconds per evaluation at the floor
+
+    def whole(key, options):
+        return pf.run(key, state, scenario, xy, y, options=options)
+
+    def timed(options):
+        ts = []
+        for r in range(repeat):
+            out = jax.block_until_ready(whole(jax.random.key(3 + r), options))
+            if r == 0:  # compiled on the first call; time the rest
+                continue
+            ts.append(timeit(whole, jax.random.key(3 + r), options, repeat=1, warmup=0)
+                      ["median_s"])
+        return float(np.median(ts)), out
+
+    results = {}
+    for label, options in (("", pf.FilterOptions()),
+                           ("adaptive_", pf.FilterOptions(num_mcmc_steps=2, max_mcmc_steps=20))):
+        total, (final, infos) = timed(options)
+        moves = np.asarray(infos.num_moves)
+        mcmc = np.asarray(infos.num_mcmc_steps)
+        # Evaluations the run needs: one per particle and measurement for the reweighting
+        # (plus one per stage of tempering), and K x (log length) per particle for a move.
+        log_len = np.arange(1, num_steps + 1)
+        evals = n * (np.asarray(infos.num_stages).sum() + moves.sum()
+                     + (mcmc * log_len).sum())
+        results[label] = total
+        figures.update({
+            f"ibis_{label}total_s": total,
+            f"ibis_{label}steps": num_steps,
+            f"ibis_{label}moves": int(moves.sum()),
+            f"ibis_{label}steps_with_moves": int((moves > 0).sum()),
+            f"ibis_{label}mcmc_steps": int(mcmc.sum()),
+            f"ibis_{label}over_floor": total / (evals * per_eval),
+            f"ibis_{label}post_mean": [float(v) for v in final.belief.mean()],
+            f"ibis_{label}post_std": [float(v) for v in final.belief.std()],
+            f"ibis_{label}log_evidence": float(final.log_evidence),
+        })
+    # A run that never resamples: the cost of a non-resampling step inside the scan.
+    t_plain, _ = timed(pf.FilterOptions(ess_threshold=1e-9))
+    step_s = t_plain / num_steps
+    moves_total = figures["ibis_moves"]
+    move_s = (results[""] - step_s * num_steps) / max(moves_total, 1)
+    figures.update({
+        "ibis_time_per_plain_step_ms": 1e3 * step_s,
+        "ibis_plain_step_over_floor": step_s / (n * per_eval),
+        "ibis_time_per_move_ms": 1e3 * move_s,
+        "bare_1e4x300_ms": 1e3 * t_bare,
+        "floor_1e4x300_ms": 1e3 * t_floor,
+        "floor_evals_per_s": 1.0 / per_eval,
+        "scenario_loglik_1e4x300_ms": 1e3 * t_ll,
+        "scenario_loglik_over_bare": t_ll / t_bare,
+        "particles_ibis_quoted_s": PARTICLES_IBIS_S,
+        "speedup_vs_quoted_ibis": PARTICLES_IBIS_S / results[""],
+        "targets": {"total_s": 0.5, "over_floor": 1.3, "loglik_over_bare": 1.3},
+    })
+    return per_eval
 
 
 def _filled_state(key, scenario, n, log_len):
@@ -31,42 +149,32 @@ def _filled_state(key, scenario, n, log_len):
     return state._replace(log=log), xy, y
 
 
-def main() -> None:
-    scenario = default_scenario()
+def kernels(scenario, figures, per_eval):
     key = jax.random.key(0)
-    figures = {}
-
-    # Reweighting only: a threshold no ESS falls under, one tempering stage.
-    reweight = jax.jit(pf.build_kernel(ess_threshold=1e-9))
+    # Reweighting only: a threshold no ESS falls under, one tempering stage (one jitted call,
+    # so this includes the dispatch of a call).
+    reweight = jax.jit(pf.build_kernel(ess_threshold=1e-9).step)
     for n in (10_000, 100_000):
         state, xy, y = _filled_state(key, scenario, n, 32)
         t = timeit(reweight, key, state, scenario, xy[0], y[0], repeat=20)
-        figures[f"reweight_N{n}_ms"] = 1e3 * t["median_s"]
+        figures[f"reweight_call_N{n}_ms"] = 1e3 * t["median_s"]
 
     # Resample-move: one stage that always resamples, K = 5 RWMH steps over a 300-long log.
     n, log_len, steps = 10_000, 300, 5
     move = jax.jit(pf.build_kernel(ess_threshold=1.0, max_tempering_stages=1,
-                                   num_mcmc_steps=steps))
+                                   num_mcmc_steps=steps).step)
     state, xy, y = _filled_state(key, scenario, n, log_len)
     state = state._replace(log=state.log._replace(count=jnp.asarray(log_len - 1, jnp.int32)))
     t_move = timeit(move, key, state, scenario, xy[-1], y[-1], repeat=10)
     _, info = move(key, state, scenario, xy[-1], y[-1])
     assert bool(info.resampled)
-
-    log = state.log
-
-    @jax.jit
-    def floor(particles):
-        return jax.vmap(lambda p: scenario.log_likelihood(p, log.xy, log.y, log.mask))(particles)
-
-    t_floor = timeit(floor, state.belief.particles, repeat=20)
     figures.update({
         "resample_move_N10000_log300_K5_ms": 1e3 * t_move["median_s"],
-        "floor_loglik_N10000_log300_ms": 1e3 * t_floor["median_s"],
-        "resample_move_over_K_floors": t_move["median_s"] / (steps * t_floor["median_s"]),
-        "target_ratio": 1.5,
+        "resample_move_over_K_floor": t_move["median_s"] / (steps * n * log_len * per_eval),
     })
 
+
+def memory(figures):
     # Peak RSS of a filter of 10^6 particles (fresh process, so nothing else is counted).
     code = (
         "import resource, jax, jax.numpy as jnp\n"
@@ -74,7 +182,7 @@ def main() -> None:
         "from infomarl.inference import particle_filter as pf\n"
         "sc = default_scenario()\n"
         "s = pf.init(jax.random.key(0), sc, 1_000_000, capacity=64)\n"
-        "k = jax.jit(pf.build_kernel())\n"
+        "k = jax.jit(pf.build_kernel().step)\n"
         "for t in range(3):\n"
         "    s, i = k(jax.random.key(t), s, sc, jnp.array([45.0, 55.0 + t]), 0.02)\n"
         "jax.block_until_ready(s)\n"
@@ -84,10 +192,20 @@ def main() -> None:
     rss_kib = int(out.stdout.strip().splitlines()[-1])
     figures["peak_rss_N1e6_MB"] = rss_kib / 1024
     figures["peak_rss_target_MB"] = 2048
+
+
+def main(parts=("ibis", "kernels", "memory")) -> None:
+    scenario = default_scenario()
+    figures = {}
+    per_eval = ibis_comparable(scenario, figures)
+    if "kernels" in parts:
+        kernels(scenario, figures, per_eval)
+    if "memory" in parts:
+        memory(figures)
     figures["bench_process_rss_MB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     figures["dtype"] = str(np.dtype(jnp.result_type(float)))
     emit("particle_filter", figures)
 
 
 if __name__ == "__main__":
-    main()
+    main(tuple(sys.argv[1:]) or ("ibis", "kernels", "memory"))

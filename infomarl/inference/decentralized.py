@@ -346,7 +346,9 @@ def _init_sharing(num_agents: int, window: int, dtype) -> SharingState:
 
 
 def measurement_sharing(scenario: Scenario, *, max_hops: int = 1, window: int | None = None,
-                        max_batch: int | None = None, **filter_options) -> FusionScheme:
+                        max_batch: int | None = None,
+                        options: particle_filter.FilterOptions | None = None,
+                        **filter_options) -> FusionScheme:
     """Fusion by forwarding raw measurements, with multi-hop relay and de-duplication.
 
     Each step every alive agent takes one measurement and transmits it, together with what it
@@ -368,7 +370,9 @@ def measurement_sharing(scenario: Scenario, *, max_hops: int = 1, window: int | 
         max_batch: measurements an agent assimilates per step (default ``A * window``: all
             it holds; lower it to bound the cost — the rest wait, oldest first, until they
             leave the window, counted as ``TeamInfo.dropped``).
-        **filter_options: options of :func:`particle_filter.build_kernel`.
+        options: the agents' :class:`~infomarl.inference.particle_filter.FilterOptions`.
+        **filter_options: the same as keywords (the fields of ``FilterOptions``), instead of
+            ``options``.
 
     Returns:
         ``FusionScheme(init, step)`` with ``init(key, num_agents, num_particles, capacity,
@@ -384,7 +388,7 @@ def measurement_sharing(scenario: Scenario, *, max_hops: int = 1, window: int | 
                          "copy can arrive max_hops - 1 steps late")
     if max_batch is not None:
         max_batch = check_positive_int("max_batch", max_batch)
-    team_kernel = particle_filter.build_team_kernel(**filter_options)
+    team_kernel = particle_filter.build_kernel(options, **filter_options).team_step
 
     def init(key, num_agents, num_particles, capacity, *, shared_seed=False) -> Team:
         filters = init_team(key, scenario, num_agents, num_particles, capacity,
@@ -574,7 +578,9 @@ def gossip(values: ArrayLike, weights: ArrayLike, *, mesh: Mesh | None = None,
 
 
 def likelihood_consensus(scenario: Scenario, *, num_rounds: int = 10, clip: float = 200.0,
-                         mesh: Mesh | None = None, **filter_options) -> FusionScheme:
+                         mesh: Mesh | None = None,
+                         options: particle_filter.FilterOptions | None = None,
+                         **filter_options) -> FusionScheme:
     """Likelihood consensus (Hlinka, Hlawatsch & Djuric 2012) over a lossy graph.
 
     Each step every alive agent ``j`` takes one measurement ``y_j`` and fits
@@ -597,7 +603,8 @@ def likelihood_consensus(scenario: Scenario, *, num_rounds: int = 10, clip: floa
         num_rounds: gossip rounds per step (>= 1).
         clip: see :func:`fit_log_likelihood`.
         mesh: optional device mesh (axis ``"agents"``) for the gossip under ``shard_map``.
-        **filter_options: options of :func:`particle_filter.build_kernel`.
+        options: the agents' :class:`~infomarl.inference.particle_filter.FilterOptions`.
+        **filter_options: the same as keywords, instead of ``options``.
 
     Returns:
         ``FusionScheme(init, step)`` as for :func:`measurement_sharing`; ``Team.shared`` is a
@@ -611,7 +618,8 @@ def likelihood_consensus(scenario: Scenario, *, num_rounds: int = 10, clip: floa
     def factor_fn(params, coeffs):
         return quadratic_features(params, prior) @ coeffs
 
-    team_kernel = particle_filter.build_team_kernel(factor_fn=factor_fn, **filter_options)
+    team_kernel = particle_filter.build_kernel(options, factor_fn=factor_fn,
+                                               **filter_options).team_step
 
     def init(key, num_agents, num_particles, capacity, *, shared_seed=False) -> Team:
         filters = init_team(key, scenario, num_agents, num_particles, capacity,

@@ -7,19 +7,27 @@ steps that leave the posterior given the whole measurement log invariant (Gilks 
 space (logit of the position within the prior box, ``log_rate`` as is) with a random-walk
 Metropolis proposal scaled by the particle covariance (default) or HMC, both from blackjax.
 
-The structure follows blackjax: :func:`init`, :func:`build_kernel` returning a pure
-``kernel(key, state, scenario, xy, y) -> (state, info)``, and :func:`update`, which checks its
-inputs eagerly and runs one jitted step.
+The structure follows blackjax: :func:`init`; :func:`build_kernel` taking one frozen
+:class:`FilterOptions` and returning the pure kernels ``FilterKernel(step, team_step)``
+(``step(key, state, scenario, xy, y) -> (state, info)``, and the same for a team of filters);
+:func:`bind`, the ``(init, step)`` pair bound to a scenario like the fusion schemes of
+:mod:`~infomarl.inference.decentralized`; and the conveniences :func:`update` and :func:`run`,
+which check their inputs eagerly and run a cached jitted program.
 """
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable
 from functools import partial
 from typing import NamedTuple
 
 import blackjax
 import jax
 import jax.numpy as jnp
+import numpy as np
+from blackjax.smc.ess import log_ess
+from blackjax.smc.solver import dichotomy
 from jax.scipy.special import logsumexp
 
 from infomarl._validation import check_positive_int, is_concrete
@@ -31,9 +39,14 @@ from infomarl.types import Array, ArrayLike, PRNGKey
 __all__ = [
     "FilterState",
     "UpdateInfo",
+    "FilterOptions",
+    "FilterKernel",
+    "BoundFilter",
+    "as_options",
     "init",
     "build_kernel",
     "build_team_kernel",
+    "bind",
     "update",
     "run",
     "to_unconstrained",
@@ -81,6 +94,8 @@ class UpdateInfo(NamedTuple):
             rejuvenation target (see ``MeasurementLog``).
         num_stages: tempering stages used (1 for an ordinary reweighting, 0 for an outlier).
         num_moves: resample-move rounds performed.
+        num_mcmc_steps: MCMC steps per particle performed, summed over the moves (equals
+            ``num_moves * FilterOptions.num_mcmc_steps`` unless the step count adapts).
     """
 
     ess: Array
@@ -92,6 +107,7 @@ class UpdateInfo(NamedTuple):
     log_overflow: Array
     num_stages: Array
     num_moves: Array
+    num_mcmc_steps: Array
 
 
 # -- unconstrained parameterization -----------------------------------------------------------
@@ -196,8 +212,124 @@ def _batch_ll(params: SourceParams, scenario: Scenario, xy: Array, y: Array,
 
 
 def _ess_of(log_w: Array) -> Array:
-    lw = log_w - logsumexp(log_w)
-    return jnp.exp(-logsumexp(2.0 * lw))
+    """ESS of (unnormalized) log-weights, along the last axis (blackjax's ``log_ess``)."""
+    return jnp.exp(jnp.vectorize(log_ess, signature="(n)->()")(log_w))
+
+
+# -- options ----------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class FilterOptions:
+    """The structural options of the filter kernel: frozen, hashable, validated on construction.
+
+    One ``FilterOptions`` is the way options travel: :func:`build_kernel`, :func:`bind`,
+    :func:`update`, :func:`run` and the fusion factories of
+    :mod:`infomarl.inference.decentralized` all take ``options=FilterOptions(...)`` (they
+    also accept the same fields as keyword arguments). Being hashable, it can be a static
+    argument of ``jax.jit``.
+
+    Attributes:
+        ess_threshold: resample-move when ``ESS < ess_threshold * N`` (fraction in (0, 1]).
+        num_mcmc_steps: ``K``, MCMC steps per particle after each resampling (>= 0); with
+            ``max_mcmc_steps`` the *minimum* number of steps.
+        max_mcmc_steps: if larger than ``num_mcmc_steps``, the number of steps adapts to the
+            diversity reached (as ``particles``' IBIS does): after ``num_mcmc_steps`` steps,
+            moves continue while the mean squared jump of the particles from their resampled
+            positions (whitened by the cloud's covariance) still grows by more than
+            ``jump_tolerance`` (relative) per step, up to ``max_mcmc_steps``. ``None``
+            (default): exactly ``num_mcmc_steps``.
+        jump_tolerance: the relative growth of the mean squared jump below which adaptive
+            moves stop (> 0).
+        move: ``"rwmh"`` (random-walk Metropolis with covariance ``s^2 * Sigma`` where
+            ``Sigma`` is the particle covariance in unconstrained space) or ``"hmc"``
+            (inverse mass matrix ``Sigma``).
+        resampling: ``"systematic"``, ``"stratified"``, ``"multinomial"`` or ``"residual"``.
+        step_scale: initial ``s`` (RWMH default ``2.38 / sqrt(3)``; HMC step size, default
+            ``0.5``), multiplied by ``exp(state.log_step_scale)``.
+        num_integration_steps: leapfrog steps per HMC move.
+        target_acceptance: acceptance the step scale adapts towards (default RWMH 0.3,
+            HMC 0.7).
+        adapt_step: adapt ``log_step_scale`` by ``0.5 * (acceptance - target)`` per move.
+        max_tempering_stages: at most this many stages per measurement (>= 1); the last one
+            takes whatever of the likelihood is left. ``1`` disables tempering.
+
+    Example:
+        >>> opts = FilterOptions(num_mcmc_steps=3, max_mcmc_steps=12)
+        >>> opts.replace(move="hmc").move
+        'hmc'
+    """
+
+    ess_threshold: float = 0.5
+    num_mcmc_steps: int = 5
+    max_mcmc_steps: int | None = None
+    jump_tolerance: float = 0.1
+    move: str = "rwmh"
+    resampling: str | Callable = "systematic"
+    step_scale: float | None = None
+    num_integration_steps: int = 5
+    target_acceptance: float | None = None
+    adapt_step: bool = True
+    max_tempering_stages: int = 16
+
+    def __post_init__(self):
+        def is_int(v):
+            return isinstance(v, int | np.integer) and not isinstance(v, bool)
+
+        if not isinstance(self.ess_threshold, int | float | np.floating) or not (
+                0.0 < float(self.ess_threshold) <= 1.0):
+            raise ValueError(f"`ess_threshold` must be in (0, 1], got {self.ess_threshold!r}")
+        if not is_int(self.num_mcmc_steps) or self.num_mcmc_steps < 0:
+            raise ValueError(
+                f"`num_mcmc_steps` must be an integer >= 0, got {self.num_mcmc_steps!r}")
+        if self.max_mcmc_steps is not None and (
+                not is_int(self.max_mcmc_steps) or self.max_mcmc_steps < self.num_mcmc_steps):
+            raise ValueError(f"`max_mcmc_steps` must be None or an integer >= num_mcmc_steps "
+                             f"= {self.num_mcmc_steps}, got {self.max_mcmc_steps!r}")
+        if not float(self.jump_tolerance) > 0:
+            raise ValueError(f"`jump_tolerance` must be > 0, got {self.jump_tolerance!r}")
+        if self.move not in MOVE_METHODS:
+            raise ValueError(f"unknown `move` {self.move!r}; choose from {MOVE_METHODS}")
+        get_resampler(self.resampling)
+        check_positive_int("num_integration_steps", self.num_integration_steps)
+        check_positive_int("max_tempering_stages", self.max_tempering_stages)
+        if self.step_scale is not None and not float(self.step_scale) > 0:
+            raise ValueError(f"`step_scale` must be > 0, got {self.step_scale!r}")
+        if self.target_acceptance is not None and not 0.0 < float(self.target_acceptance) < 1.0:
+            raise ValueError(
+                f"`target_acceptance` must be in (0, 1), got {self.target_acceptance!r}")
+        if not isinstance(self.adapt_step, bool | np.bool_):
+            raise TypeError(f"`adapt_step` must be a bool, got {type(self.adapt_step).__name__}")
+
+    def replace(self, **changes) -> FilterOptions:
+        """A copy with ``changes`` applied (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def mcmc_step_range(self) -> tuple[int, int]:
+        """``(minimum, maximum)`` MCMC steps per move."""
+        top = self.num_mcmc_steps if self.max_mcmc_steps is None else self.max_mcmc_steps
+        return self.num_mcmc_steps, top
+
+
+def as_options(options: FilterOptions | None = None, **kwargs) -> FilterOptions:
+    """``options``, or a ``FilterOptions`` built from the keyword form ``**kwargs``.
+
+    Raises:
+        TypeError: ``options`` is not a ``FilterOptions``, both forms are given, or a keyword
+            is not a field of ``FilterOptions``.
+        ValueError: an option is out of range.
+    """
+    if options is not None:
+        if not isinstance(options, FilterOptions):
+            raise TypeError(f"`options` must be a FilterOptions, got {type(options).__name__}")
+        if kwargs:
+            raise TypeError(f"pass either `options` or keyword options, not both (got "
+                            f"{sorted(kwargs)})")
+        return options
+    fields = {f.name for f in dataclasses.fields(FilterOptions)}
+    unknown = sorted(set(kwargs) - fields)
+    if unknown:
+        raise TypeError(f"unknown filter option(s) {unknown}; FilterOptions has {sorted(fields)}")
+    return FilterOptions(**kwargs)
 
 
 # -- the filter -------------------------------------------------------------------------------
@@ -220,106 +352,135 @@ def init(key: PRNGKey, scenario: Scenario, num_particles: int, capacity: int) ->
                        jnp.zeros((), dtype), jnp.zeros((), jnp.int32))
 
 
-def _run_chains(key, z, init, step, num_steps):
-    """``num_steps`` MCMC transitions from each row of ``z``; ``(positions, mean acceptance)``."""
+def _run_chains(key, z, init_fn, step_fn, steps: tuple[int, int], whiten, tolerance):
+    """MCMC transitions from each row of ``z`` (all chains in one batched step).
 
-    def one_chain(key, z0):
-        def body(state, k):
-            state, info = step(k, state)
-            return state, info.acceptance_rate
+    Runs ``steps[0]`` transitions, then (if ``steps[1] > steps[0]``) more while the mean
+    squared whitened jump ``mean_i |whiten @ (z_i - z0_i)|^2`` grows by more than
+    ``tolerance`` per step, up to ``steps[1]``. Returns ``(positions, mean acceptance,
+    number of steps)``.
+    """
+    lo, hi = steps
+    n, dtype = z.shape[0], z.dtype
+    states = jax.vmap(init_fn)(z)
 
-        state, acc = jax.lax.scan(body, init(z0), jax.random.split(key, num_steps))
-        return state.position, jnp.mean(acc)
+    def body(carry):
+        key, states, count, acc_sum, msd, _ = carry
+        key, key_step = jax.random.split(key)
+        states, info = jax.vmap(step_fn)(jax.random.split(key_step, n), states)
+        acc = jnp.where(jnp.isfinite(info.acceptance_rate), info.acceptance_rate, 0.0)
+        new_msd = msd
+        if hi > lo:
+            jump = (states.position - z) @ whiten.T
+            new_msd = jnp.mean(jnp.sum(jump**2, -1))
+        return key, states, count + 1, acc_sum + jnp.mean(acc), new_msd, msd
 
-    return jax.vmap(one_chain)(jax.random.split(key, z.shape[0]), z)
+    def cond(carry):
+        _, _, count, _, msd, prev = carry
+        more = count < lo
+        if hi > lo:
+            more = more | ((count < hi) & (msd > (1.0 + tolerance) * prev))
+        return more
 
-
-def _rwmh_moves(key, z, scenario, log, temper, bucket, chol, num_steps, factor=(None, None)):
-    kernel = blackjax.mcmc.random_walk.build_additive_step()
-    logdensity = partial(_log_target, scenario=scenario, log=log, log_temper=temper,
-                         bucket=bucket, factor_fn=factor[0], factor_coeffs=factor[1])
-    proposal = blackjax.mcmc.random_walk.normal(chol)
-    return _run_chains(key, z, lambda z0: blackjax.mcmc.random_walk.init(z0, logdensity),
-                       lambda k, state: kernel(k, state, logdensity, proposal), num_steps)
-
-
-def _hmc_moves(key, z, scenario, log, temper, bucket, inv_mass, step_size, num_steps,
-               num_integration_steps, factor=(None, None)):
-    kernel = blackjax.mcmc.hmc.build_kernel()
-    logdensity = partial(_log_target, scenario=scenario, log=log, log_temper=temper,
-                         bucket=bucket, factor_fn=factor[0], factor_coeffs=factor[1])
-    return _run_chains(
-        key, z, lambda z0: blackjax.mcmc.hmc.init(z0, logdensity),
-        lambda k, state: kernel(k, state, logdensity, step_size, inv_mass,
-                                num_integration_steps), num_steps)
+    zero = jnp.zeros((), dtype)
+    _, states, count, acc_sum, _, _ = jax.lax.while_loop(
+        cond, body, (key, states, jnp.zeros((), jnp.int32), zero, zero, zero))
+    return states.position, acc_sum / jnp.maximum(count, 1), count
 
 
-def build_kernel(
-    *,
-    ess_threshold: float = 0.5,
-    num_mcmc_steps: int = 5,
-    move: str = "rwmh",
-    resampling: str = "systematic",
-    step_scale: float | None = None,
-    num_integration_steps: int = 5,
-    target_acceptance: float | None = None,
-    adapt_step: bool = True,
-    max_tempering_stages: int = 16,
-    factor_fn=None,
-):
-    """Build the pure filter kernel ``kernel(key, state, scenario, xy, y) -> (state, info)``.
+class FilterKernel:
+    """The pure kernels :func:`build_kernel` returns: ``FilterKernel(step, team_step)``.
+
+    Attributes:
+        step: ``step(key, state, scenario, xy, y, valid=None, factor=None) -> (state, info)``
+            for one filter.
+        team_step: ``team_step(keys[A], states[A], scenario, xy[A, B, 2], y[A, B],
+            valid[A, B], factor=None) -> (states, infos)`` for a team of ``A`` filters, every
+            output with a leading axis ``A``. Equivalent to ``jax.vmap(step)`` but faster: the
+            tempering loop and the resample-move branch are decided for the whole team (a move
+            runs, batched, only when some filter needs one, and in teams of 16 or more only for
+            the filters that need it, see :func:`move_batch_sizes`), whereas under a plain
+            ``vmap`` every stage computes the moves of every filter.
+
+    Calling the kernel is calling ``step``; it unpacks as ``step, team_step = kernel``.
+    """
+
+    __slots__ = ("step", "team_step", "__weakref__")
+
+    def __init__(self, step: Callable, team_step: Callable):
+        object.__setattr__(self, "step", step)
+        object.__setattr__(self, "team_step", team_step)
+
+    def __setattr__(self, name, value):
+        raise AttributeError("FilterKernel is immutable")
+
+    def __call__(self, *args, **kwargs):
+        return self.step(*args, **kwargs)
+
+    def __iter__(self):
+        return iter((self.step, self.team_step))
+
+    @property
+    def team(self) -> Callable:
+        """Alias of :attr:`team_step` (the former ``kernel.team`` attribute)."""
+        return self.team_step
+
+
+def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | None = None,
+                 **kwargs) -> FilterKernel:
+    """Build the pure filter kernels ``FilterKernel(step, team_step)``.
+
+    ``step(key, state, scenario, xy, y, valid=None, factor=None) -> (state, UpdateInfo)``
+    assimilates one measurement (``xy[2]``, scalar ``y``) or a batch taken together
+    (``xy[B, 2]``, ``y[B]``).
 
     One measurement is assimilated by adaptive tempering: its likelihood enters as
     ``p(y | theta)^delta`` in stages, each ``delta`` the largest that keeps the ESS at
-    ``ess_threshold * N`` (bisection), with resample-move between stages. A measurement that
-    keeps the ESS above the threshold takes one stage and no move — the plain bootstrap
-    reweighting; a very informative one (the first detection of a plume) takes several, which
-    keeps the particle cloud and the evidence estimate healthy.
+    ``ess_threshold * N`` (blackjax's ``dichotomy`` on ``log_ess``), with resample-move between
+    stages. A measurement that keeps the ESS above the threshold takes one stage and no move —
+    the plain bootstrap reweighting, which the kernel computes without entering the tempering
+    loop; a very informative one (the first detection of a plume) takes several, which keeps
+    the particle cloud and the evidence estimate healthy.
 
     Args:
-        ess_threshold: resample-move when ``ESS < ess_threshold * N`` (fraction in (0, 1]).
-        num_mcmc_steps: ``K``, MCMC steps per particle after each resampling (>= 0).
-        move: ``"rwmh"`` (random-walk Metropolis with covariance ``s^2 * Sigma`` where
-            ``Sigma`` is the particle covariance in unconstrained space) or ``"hmc"``
-            (inverse mass matrix ``Sigma``).
-        resampling: ``"systematic"``, ``"stratified"``, ``"multinomial"`` or ``"residual"``.
-        step_scale: initial ``s`` (RWMH default ``2.38 / sqrt(3)``; HMC step size, default
-            ``0.5``), multiplied by ``exp(state.log_step_scale)``.
-        num_integration_steps: leapfrog steps per HMC move.
-        target_acceptance: acceptance the step scale adapts towards (RWMH 0.3, HMC 0.7).
-        adapt_step: adapt ``log_step_scale`` by ``0.5 * (acceptance - target)`` per move.
-        max_tempering_stages: at most this many stages per measurement (>= 1); the last one
-            takes whatever of the likelihood is left. ``1`` disables tempering.
+        options: a :class:`FilterOptions` (default ``FilterOptions()``).
         factor_fn: optional ``factor_fn(params, coeffs[R]) -> log-factor`` (``params`` of any
             batch shape), *linear* in ``coeffs``: an extra log-likelihood term beyond the
             measurement log, e.g. teammates' likelihood fused by consensus
-            (:mod:`infomarl.inference.decentralized`). The team kernel then takes
-            ``factor=(previous[A, R], new[A, R])``: the target moves from ``previous`` to
-            ``new`` coefficients (tempered with the batch), and MCMC moves target the log plus
-            the factor.
+            (:mod:`infomarl.inference.decentralized`). The kernels then take
+            ``factor=(previous[R], new[R])`` (team: ``[A, R]``): the target moves from
+            ``previous`` to ``new`` coefficients (tempered with the batch), and MCMC moves
+            target the log plus the factor.
+        **kwargs: the fields of :class:`FilterOptions` as keywords instead of ``options``.
 
-    The kernel is pure and jittable with static shapes; ``jax.vmap`` it over a leading axis
-    of states (e.g. one filter per agent).
+    The kernels' other arguments: ``valid`` (optional boolean ``[B]``, team ``[A, B]``)
+    marks the batch entries to assimilate — ``False`` entries (a message that did not
+    arrive, padding) are ignored and not appended to the log; ``factor`` as above, required
+    exactly when ``factor_fn`` is given.
+
+    The kernels are pure and jittable with static shapes and do not jit themselves; ``jax.jit``
+    them at the outermost caller, and ``jax.vmap`` ``step`` over a leading axis of states
+    (``team_step`` does that faster).
+
+    Raises:
+        ValueError/TypeError: bad options, or a ``factor_fn`` that is not callable.
     """
-    if not 0.0 < float(ess_threshold) <= 1.0:
-        raise ValueError(f"`ess_threshold` must be in (0, 1], got {ess_threshold!r}")
-    if (isinstance(num_mcmc_steps, bool) or not isinstance(num_mcmc_steps, int)
-            or num_mcmc_steps < 0):
-        raise ValueError(f"`num_mcmc_steps` must be an integer >= 0, got {num_mcmc_steps!r}")
-    if move not in MOVE_METHODS:
-        raise ValueError(f"unknown `move` {move!r}; choose from {MOVE_METHODS}")
-    resampler = get_resampler(resampling)
-    num_integration_steps = check_positive_int("num_integration_steps", num_integration_steps)
-    max_tempering_stages = check_positive_int("max_tempering_stages", max_tempering_stages)
-    if step_scale is None:
-        step_scale = 2.38 / 3**0.5 if move == "rwmh" else 0.5
-    if not float(step_scale) > 0:
-        raise ValueError(f"`step_scale` must be > 0, got {step_scale!r}")
-    if target_acceptance is None:
-        target_acceptance = 0.3 if move == "rwmh" else 0.7
-
+    opts = as_options(options, **kwargs)
     if factor_fn is not None and not callable(factor_fn):
         raise TypeError(f"`factor_fn` must be callable, got {type(factor_fn).__name__}")
+    ess_threshold = float(opts.ess_threshold)
+    resampler = get_resampler(opts.resampling)
+    move = opts.move
+    steps = opts.mcmc_step_range
+    num_integration_steps = opts.num_integration_steps
+    max_tempering_stages = opts.max_tempering_stages
+    step_scale = opts.step_scale
+    if step_scale is None:
+        step_scale = 2.38 / 3**0.5 if move == "rwmh" else 0.5
+    target_acceptance = opts.target_acceptance
+    if target_acceptance is None:
+        target_acceptance = 0.3 if move == "rwmh" else 0.7
+    adapt_step = opts.adapt_step
 
     def resample_move(key, params, log_w, log, temper, bucket, scenario, log_step_scale,
                       coeffs=None):
@@ -328,31 +489,40 @@ def build_kernel(
         idx = resampler(key_resample, jax.nn.softmax(log_w), n)
         z = z0 = to_unconstrained(params, scenario.prior)[idx]
         dtype = z.dtype
-        if num_mcmc_steps == 0:
+        if steps[1] == 0:
             moved, _ = from_unconstrained(z, scenario.prior)
-            return moved, jnp.zeros((), dtype), log_step_scale
+            return moved, jnp.zeros((), dtype), log_step_scale, jnp.zeros((), jnp.int32)
         # Proposal geometry from the resampled cloud; a relative jitter keeps it positive
         # definite when the particles have (nearly) collapsed.
         cov = jnp.cov(z, rowvar=False).astype(dtype)
         scale = jnp.maximum(jnp.diagonal(cov), 1e-8)
         cov = cov + jnp.diag(1e-4 * scale + 1e-10)
+        chol = jnp.linalg.cholesky(cov)
+        whiten = jax.scipy.linalg.solve_triangular(chol, jnp.eye(3, dtype=dtype), lower=True)
         s = step_scale * jnp.exp(log_step_scale)
+        logdensity = partial(_log_target, scenario=scenario, log=log, log_temper=temper,
+                             bucket=bucket, factor_fn=factor_fn, factor_coeffs=coeffs)
         if move == "rwmh":
-            chol = jnp.linalg.cholesky(cov)
-            z, acc = _rwmh_moves(key_move, z, scenario, log, temper, bucket, s * chol,
-                                 num_mcmc_steps, (factor_fn, coeffs))
+            kernel = blackjax.mcmc.random_walk.build_additive_step()
+            proposal = blackjax.mcmc.random_walk.normal(s * chol)
+            z, acc, count = _run_chains(
+                key_move, z, lambda p: blackjax.mcmc.random_walk.init(p, logdensity),
+                lambda k, st: kernel(k, st, logdensity, proposal), steps, whiten,
+                opts.jump_tolerance)
         else:
-            z, acc = _hmc_moves(key_move, z, scenario, log, temper, bucket, cov, s,
-                                num_mcmc_steps, num_integration_steps, (factor_fn, coeffs))
+            kernel = blackjax.mcmc.hmc.build_kernel()
+            z, acc, count = _run_chains(
+                key_move, z, lambda p: blackjax.mcmc.hmc.init(p, logdensity),
+                lambda k, st: kernel(k, st, logdensity, s, cov, num_integration_steps),
+                steps, whiten, opts.jump_tolerance)
         # A non-finite proposal geometry (overflowing covariance) must not leak NaN particles:
         # such chains stay where resampling put them.
         z = jnp.where(jnp.all(jnp.isfinite(z), -1, keepdims=True), z, z0)
         acc = jnp.where(jnp.isfinite(acc), acc, 0.0)
-        acc = jnp.mean(acc)
         if adapt_step:
             log_step_scale = jnp.clip(log_step_scale + 0.5 * (acc - target_acceptance), -5, 3)
         moved, _ = from_unconstrained(z, scenario.prior)
-        return moved, acc, log_step_scale
+        return moved, acc, log_step_scale, count
 
     def batch_ll(params, scenario, xy, y, valid, increment):
         ll = _batch_ll(params, scenario, xy, y, valid)
@@ -362,13 +532,16 @@ def build_kernel(
         return ll
 
     def prepare(state: FilterState, scenario: Scenario, xy, y, valid, increment):
-        """Per filter: first reweighting, outlier check, and the log with the batch appended."""
+        """Per filter: the plain reweighting, outlier check, and the log with the batch."""
         belief = state.belief
         dtype = belief.log_weights.dtype
         batch = y.shape[0]
         ll0 = batch_ll(belief.particles, scenario, xy, y, valid, increment)
         log_w0 = belief.normalized_log_weights()
-        outlier = ~jnp.isfinite(logsumexp(log_w0 + ll0))
+        unnorm = log_w0 + ll0
+        inc = logsumexp(unnorm)
+        outlier = ~jnp.isfinite(inc)
+        plain_ess = jnp.exp(2.0 * inc - logsumexp(2.0 * unnorm))
         accepted = valid & ~outlier
         num_new = jnp.sum(accepted.astype(jnp.int32))
         log_overflow = (state.log.count + num_new > state.log.capacity) & (num_new > 0)
@@ -377,23 +550,17 @@ def build_kernel(
             slots.append(log.count % log.capacity)
             log = log.append(xy[b], y[b], valid=accepted[b])
         slots = jnp.stack(slots)
-        return log_w0, ll0, outlier, accepted, log, slots, log.mask.astype(dtype), log_overflow
+        return (log_w0, ll0, unnorm - inc, inc, plain_ess, outlier, accepted, log, slots,
+                log.mask.astype(dtype), log_overflow)
 
-    def choose_delta(lw, ll, remaining, last, threshold):
-        # Largest delta in (0, remaining] whose reweighting keeps ESS >= threshold.
-        dtype = lw.dtype
-        ok_all = _ess_of(_tempered(lw, ll, remaining)) >= threshold
-
-        def bisect(_, bounds):
-            lo, hi = bounds
-            mid = 0.5 * (lo + hi)
-            good = _ess_of(_tempered(lw, ll, mid)) >= threshold
-            return jnp.where(good, mid, lo), jnp.where(good, hi, mid)
-
-        lo, _ = jax.lax.fori_loop(0, 30, bisect, (jnp.zeros((), dtype), remaining))
+    def solve_delta(lw, ll, remaining, threshold):
+        """Largest delta in (0, remaining] keeping ESS >= threshold, floored at 1/stages."""
+        target = jnp.log(threshold)
+        root = dichotomy(lambda d: log_ess(_tempered(lw, ll, d)) - target,
+                         jnp.zeros((), lw.dtype), remaining)
+        root = jnp.where(jnp.isnan(root), 0.0, root)
         # A floor on delta bounds the number of stages when few particles survive at all.
-        delta = jnp.maximum(lo, jnp.minimum(remaining, 1.0 / max_tempering_stages))
-        return jnp.where(ok_all | last, remaining, delta)
+        return jnp.maximum(root, jnp.minimum(remaining, 1.0 / max_tempering_stages))
 
     class Carry(NamedTuple):
         key: Array
@@ -406,10 +573,11 @@ def build_kernel(
         moves: Array
         acc_sum: Array
         log_step_scale: Array
+        mcmc_steps: Array
 
-    def team_kernel(keys: PRNGKey, states: FilterState, scenario: Scenario, xy: ArrayLike,
-                    y: ArrayLike, valid: ArrayLike,
-                    factor: tuple[Array, Array] | None = None) -> tuple[FilterState, UpdateInfo]:
+    def team_step(keys: PRNGKey, states: FilterState, scenario: Scenario, xy: ArrayLike,
+                  y: ArrayLike, valid: ArrayLike,
+                  factor: tuple[Array, Array] | None = None) -> tuple[FilterState, UpdateInfo]:
         n = states.belief.log_weights.shape[-1]
         dtype = states.belief.log_weights.dtype
         threshold = ess_threshold * n
@@ -425,32 +593,50 @@ def build_kernel(
         else:
             prev_c, new_c = (jnp.asarray(f, dtype) for f in factor)
         incr_c = new_c - prev_c
-        (log_w0, ll0, outlier, accepted, logs, slots, base_temper,
-         log_overflow) = jax.vmap(prepare, in_axes=(0, None, 0, 0, 0, 0))(
+        (log_w0, ll0, log_w_plain, inc_plain, plain_ess, outlier, accepted, logs, slots,
+         base_temper, log_overflow) = jax.vmap(prepare, in_axes=(0, None, 0, 0, 0, 0))(
             states, scenario, xy, y, valid, incr_c)
+        zeros = jnp.zeros((num_filters,), dtype)
+        izeros = jnp.zeros((num_filters,), jnp.int32)
+        keys = jnp.asarray(keys)
+
+        def plain(_):
+            """Every filter keeps its ESS: one stage, no move, no tempering loop."""
+            return Carry(keys, states.belief.particles,
+                         jnp.where(outlier[:, None], log_w0, log_w_plain), ll0,
+                         jnp.ones_like(zeros), jnp.where(outlier, 0.0, inc_plain),
+                         (~outlier).astype(jnp.int32), izeros, zeros, states.log_step_scale,
+                         izeros)
 
         def cond(c: Carry):
             return jnp.any((c.lam < 1.0) & ~outlier)
 
-        def reweight(c: Carry, outlier_i, accepted_i, slots_i, base_i):
-            active = (c.lam < 1.0) & ~outlier_i
-            remaining = 1.0 - c.lam
-            last = c.stage + 1 >= max_tempering_stages
-            delta = choose_delta(c.log_w, c.ll, remaining, last, threshold)
-            unnorm = _tempered(c.log_w, c.ll, delta)
-            inc = logsumexp(unnorm)
-            log_w = jnp.where(active, unnorm - inc, c.log_w)
-            done = (delta >= remaining) | last
-            lam = jnp.where(active, jnp.where(done, 1.0, c.lam + delta), c.lam)
-            do_move = active & (_ess_of(log_w) < threshold * (1.0 + 1e-4))
-            temper = base_i.at[slots_i].set(jnp.where(accepted_i, lam, base_i[slots_i]))
-            return log_w, lam, jnp.where(active, inc, 0.0), active, do_move, temper
-
         def body(c: Carry) -> Carry:
             split = jax.vmap(jax.random.split)(c.key)
             key, key_move = split[:, 0], split[:, 1]
-            log_w, lam, inc, active, do_move, temper = jax.vmap(reweight)(
-                c, outlier, accepted, slots, base_temper)
+            active = (c.lam < 1.0) & ~outlier
+            remaining = 1.0 - c.lam
+            last = c.stage + 1 >= max_tempering_stages
+            full = _tempered(c.log_w, c.ll, remaining[:, None])
+            need = active & ~last & (_ess_of(full) < threshold)
+            # Bisection only when some filter needs it (decided for the team, so it stays a
+            # branch rather than a select).
+            delta = jax.lax.cond(
+                jnp.any(need),
+                lambda _: jax.vmap(solve_delta, in_axes=(0, 0, 0, None))(
+                    c.log_w, c.ll, remaining, threshold),
+                lambda _: remaining, None)
+            delta = jnp.where(need, delta, remaining)
+            unnorm = _tempered(c.log_w, c.ll, delta[:, None])
+            inc = logsumexp(unnorm, axis=-1)
+            log_w = jnp.where(active[:, None], unnorm - inc[:, None], c.log_w)
+            partial_stage = delta < remaining
+            lam = jnp.where(active, jnp.where(partial_stage, c.lam + delta, 1.0), c.lam)
+            # A partial stage always ends at the threshold: it is followed by a move.
+            do_move = active & (partial_stage | (_ess_of(log_w) < threshold * (1.0 + 1e-4)))
+            inc = jnp.where(active, inc, 0.0)
+            temper = jax.vmap(lambda b, s, a, lm: b.at[s].set(jnp.where(a, lm, b[s])))(
+                base_temper, slots, accepted, lam)
 
             def moved(_):
                 # One prefix bucket for the whole team: unbatched, so the switch stays a switch.
@@ -464,10 +650,10 @@ def build_kernel(
 
                 def move_some(size):
                     """Moves for the ``size`` filters that need them first (compaction)."""
-                    def run(_):
+                    def run_moves(_):
                         idx = jnp.argsort(~do_move, stable=True)[:size]
                         take = lambda v: v[idx]
-                        params, acc, lss = jax.vmap(one)(
+                        params, acc, lss, count = jax.vmap(one)(
                             key_move[idx], jax.tree.map(take, c.params), log_w[idx],
                             jax.tree.map(take, logs), temper[idx], c.log_step_scale[idx],
                             coeffs[idx])
@@ -475,10 +661,9 @@ def build_kernel(
                             params, scenario, xy[idx], y[idx], valid[idx], incr_c[idx])
                         put = lambda full, part: full.at[idx].set(part)
                         return (jax.tree.map(put, c.params, params), put(c.ll, ll),
-                                put(jnp.zeros((num_filters,), dtype), acc),
-                                put(c.log_step_scale, lss))
+                                put(zeros, acc), put(c.log_step_scale, lss), put(izeros, count))
 
-                    return run
+                    return run_moves
 
                 sizes = move_batch_sizes(num_filters)
                 if len(sizes) == 1:
@@ -488,9 +673,10 @@ def build_kernel(
                                       [move_some(k) for k in sizes], None)
 
             def skipped(_):
-                return c.params, c.ll, jnp.zeros((num_filters,), dtype), c.log_step_scale
+                return c.params, c.ll, zeros, c.log_step_scale, izeros
 
-            m_params, m_ll, m_acc, m_lss = jax.lax.cond(jnp.any(do_move), moved, skipped, None)
+            m_params, m_ll, m_acc, m_lss, m_steps = jax.lax.cond(
+                jnp.any(do_move), moved, skipped, None)
             pick = lambda a, b: jnp.where(do_move.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
             params = jax.tree.map(pick, m_params, c.params)
             equal = jnp.full_like(log_w, -jnp.log(n))
@@ -498,31 +684,32 @@ def build_kernel(
                          c.increment + inc, c.stage + active.astype(jnp.int32),
                          c.moves + do_move.astype(jnp.int32),
                          c.acc_sum + jnp.where(do_move, m_acc, 0.0),
-                         pick(m_lss, c.log_step_scale))
+                         pick(m_lss, c.log_step_scale),
+                         c.mcmc_steps + jnp.where(do_move, m_steps, 0))
 
-        zeros = jnp.zeros((num_filters,), dtype)
-        izeros = jnp.zeros((num_filters,), jnp.int32)
-        init_carry = Carry(jnp.asarray(keys), states.belief.particles, log_w0, ll0, zeros,
-                           zeros, izeros, izeros, zeros, states.log_step_scale)
-        c = jax.lax.while_loop(cond, body, init_carry)
+        def tempered(_):
+            init_carry = Carry(keys, states.belief.particles, log_w0, ll0, zeros, zeros, izeros,
+                               izeros, zeros, states.log_step_scale, izeros)
+            return jax.lax.while_loop(cond, body, init_carry)
+
+        easy = outlier | (plain_ess >= threshold * (1.0 + 1e-4))
+        c = jax.lax.cond(jnp.all(easy), plain, tempered, None)
         # D_KL(post || prior) = E_post[log p(y | theta)] - log p(y | past), valid after moves.
         w = jnp.exp(c.log_w)
         expected_ll = jnp.sum(jnp.where(w > 0, w * c.ll, 0.0), axis=-1)
         info_gain = jnp.where(outlier, 0.0, jnp.maximum(expected_ll - c.increment, 0.0))
         new_belief = ParticleBelief(c.params, c.log_w)
-        # ESS the plain (untempered) reweighting would have had.
-        plain_ess = jax.vmap(_ess_of)(log_w0 + ll0)
         ess = jnp.where(outlier, jax.vmap(ParticleBelief.ess)(states.belief), plain_ess)
         acc = jnp.where(c.moves > 0, c.acc_sum / jnp.maximum(c.moves, 1), jnp.nan)
         new_states = FilterState(new_belief, logs, states.log_evidence + c.increment,
                                  c.log_step_scale, states.num_updates + 1)
         info = UpdateInfo(ess, acc, c.moves > 0, c.increment, info_gain, outlier, log_overflow,
-                          c.stage, c.moves)
+                          c.stage, c.moves, c.mcmc_steps)
         return new_states, info
 
-    def kernel(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike,
-               y: ArrayLike, valid: ArrayLike | None = None,
-               factor: tuple[Array, Array] | None = None) -> tuple[FilterState, UpdateInfo]:
+    def step(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike,
+             y: ArrayLike, valid: ArrayLike | None = None,
+             factor: tuple[Array, Array] | None = None) -> tuple[FilterState, UpdateInfo]:
         dtype = state.belief.log_weights.dtype
         # One measurement (xy[2], y[]) or a batch taken together (xy[B, 2], y[B], valid[B]).
         xy = jnp.asarray(xy, dtype).reshape(-1, 2)
@@ -532,35 +719,80 @@ def build_kernel(
         add = lambda v: jnp.asarray(v)[None]
         if factor is not None:
             factor = tuple(add(f) for f in factor)
-        new, info = team_kernel(add(key), jax.tree.map(add, state), scenario, add(xy), add(y),
-                                add(valid), factor)
+        new, info = team_step(add(key), jax.tree.map(add, state), scenario, add(xy), add(y),
+                              add(valid), factor)
         return jax.tree.map(lambda v: v[0], new), jax.tree.map(lambda v: v[0], info)
 
-    kernel.team = team_kernel
-    return kernel
+    return FilterKernel(step, team_step)
 
 
-def build_team_kernel(**options):
-    """The kernel for a team of filters: ``team_kernel(keys[A], states[A], scenario, xy[A, B, 2],
-    y[A, B], valid[A, B]) -> (states, infos)``, every output with a leading axis ``A``.
+def build_team_kernel(options: FilterOptions | None = None, **kwargs) -> Callable:
+    """``build_kernel(options, **kwargs).team_step``: the kernel for a team of filters.
 
-    Equivalent to ``jax.vmap(build_kernel(**options))`` but faster: the tempering loop and the
-    resample-move branch are decided for the whole team (a move runs, batched, only when some
-    filter needs one, and in teams of 16 or more only for the filters that need it, see
-    :func:`move_batch_sizes`), whereas under a plain ``vmap`` every stage computes the moves
-    of every filter. ``options`` are those of :func:`build_kernel`.
+    ``team_step(keys[A], states[A], scenario, xy[A, B, 2], y[A, B], valid[A, B]) ->
+    (states, infos)``; see :class:`FilterKernel`.
     """
-    return build_kernel(**options).team
+    return build_kernel(options, **kwargs).team_step
+
+
+class BoundFilter(NamedTuple):
+    """A filter bound to its scenario and options, shaped like the fusion schemes.
+
+    Attributes:
+        init: ``init(key, num_particles, capacity) -> FilterState``.
+        step: ``step(key, state, xy, y, valid=None) -> (FilterState, UpdateInfo)``, the pure
+            kernel (not jitted; ``jax.jit`` it).
+    """
+
+    init: Callable
+    step: Callable
+
+
+def bind(scenario: Scenario, options: FilterOptions | None = None, **kwargs) -> BoundFilter:
+    """The filter as a ``BoundFilter(init, step)`` pair bound to ``scenario`` and the options.
+
+    Mirrors :func:`infomarl.inference.decentralized.measurement_sharing`'s
+    ``FusionScheme(init, step)``.
+
+    Args:
+        scenario: the ``Scenario``.
+        options: a :class:`FilterOptions`, or its fields as ``**kwargs``.
+
+    Example:
+        >>> import jax
+        >>> from infomarl.experiments.demo import default_scenario
+        >>> pf = bind(default_scenario(), num_mcmc_steps=3)
+        >>> state = pf.init(jax.random.key(0), 256, 8)
+        >>> state, info = jax.jit(pf.step)(jax.random.key(1), state, [40.0, 50.0], 0.01)
+        >>> int(state.log.count)
+        1
+    """
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"`scenario` must be a Scenario, got {type(scenario).__name__}")
+    kernel = build_kernel(options, **kwargs)
+
+    def init_fn(key: PRNGKey, num_particles: int, capacity: int) -> FilterState:
+        return init(key, scenario, num_particles, capacity)
+
+    def step_fn(key: PRNGKey, state: FilterState, xy: ArrayLike, y: ArrayLike,
+                valid: ArrayLike | None = None) -> tuple[FilterState, UpdateInfo]:
+        return kernel.step(key, state, scenario, xy, y, valid)
+
+    return BoundFilter(init_fn, step_fn)
 
 
 @partial(jax.jit, static_argnames=("options",))
 def _jitted_update(key, state, scenario, xy, y, valid, options):
-    return build_kernel(**dict(options))(key, state, scenario, xy, y, valid)
+    return build_kernel(options).step(key, state, scenario, xy, y, valid)
 
 
 def update(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike, y: ArrayLike,
-           valid: ArrayLike | None = None, **options) -> tuple[FilterState, UpdateInfo]:
+           valid: ArrayLike | None = None, *, options: FilterOptions | None = None,
+           **kwargs) -> tuple[FilterState, UpdateInfo]:
     """Assimilate one measurement ``y`` taken at ``xy[2]`` (m): one jitted call.
+
+    A convenience over ``build_kernel(options).step`` that validates its inputs eagerly and
+    runs a cached, jitted kernel (compiled once per ``FilterOptions`` and input shapes).
 
     A batch of measurements taken together (several agents sensing at once) is assimilated
     jointly with ``xy[B, 2]``, ``y[B]`` and an optional boolean ``valid[B]`` (``False``
@@ -577,7 +809,7 @@ def update(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike, 
         xy: position ``[2]`` (m), or ``[B, 2]``.
         y: the measured value (scalar; sensor units), or ``[B]``.
         valid: optional ``[B]`` mask of the batch entries to assimilate.
-        **options: keyword arguments of :func:`build_kernel` (``ess_threshold``,
+        options: a :class:`FilterOptions`; or its fields as ``**kwargs`` (``ess_threshold``,
             ``num_mcmc_steps``, ``move``, ``resampling``, ...).
 
     Returns:
@@ -587,6 +819,7 @@ def update(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike, 
         ValueError/TypeError: on NaN/inf or misshapen ``xy``/``y``, measurements the sensor
             cannot produce, or bad options.
     """
+    opts = as_options(options, **kwargs)
     if is_concrete(xy, y):
         xy, y = scenario.check_inputs(xy, y)
         if jnp.ndim(xy) not in (1, 2):
@@ -594,13 +827,12 @@ def update(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike, 
     if valid is not None and jnp.shape(valid) != jnp.shape(y):
         raise ValueError(f"`valid` must have the shape of `y` {jnp.shape(y)}, got "
                          f"{jnp.shape(valid)}")
-    build_kernel(**options)  # validates the options eagerly
-    return _jitted_update(key, state, scenario, xy, y, valid, tuple(sorted(options.items())))
+    return _jitted_update(key, state, scenario, xy, y, valid, opts)
 
 
 @partial(jax.jit, static_argnames=("options",))
 def _jitted_run(key, state, scenario, xy, y, options):
-    kernel = build_kernel(**dict(options))
+    kernel = build_kernel(options).step
 
     def body(state, inputs):
         k, xy_t, y_t = inputs
@@ -610,18 +842,20 @@ def _jitted_run(key, state, scenario, xy, y, options):
     return jax.lax.scan(body, state, (keys, xy, y))
 
 
-def run(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike, y: ArrayLike,
-        **options) -> tuple[FilterState, UpdateInfo]:
+def run(key: PRNGKey, state: FilterState, scenario: Scenario, xy: ArrayLike, y: ArrayLike, *,
+        options: FilterOptions | None = None, **kwargs) -> tuple[FilterState, UpdateInfo]:
     """Assimilate a sequence of measurements ``y[T]`` at ``xy[T, 2]`` in one jitted ``scan``.
 
-    Equivalent to ``T`` calls of :func:`update` with keys ``jax.random.split(key, T)``.
+    Equivalent to ``T`` calls of :func:`update` with keys ``jax.random.split(key, T)``; like
+    :func:`update` it validates eagerly and runs a cached jitted program (per options and
+    shapes). ``options``/``**kwargs`` as for :func:`update`.
 
     Returns:
         ``(final_state, infos)`` where each field of ``infos`` has a leading axis ``T``.
     """
+    opts = as_options(options, **kwargs)
     if is_concrete(xy, y):
         xy, y = scenario.check_inputs(xy, y)
         if jnp.ndim(xy) != 2:
             raise ValueError(f"`xy` must have shape (T, 2), got {jnp.shape(xy)}")
-    build_kernel(**options)
-    return _jitted_run(key, state, scenario, xy, y, tuple(sorted(options.items())))
+    return _jitted_run(key, state, scenario, xy, y, opts)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -45,7 +46,19 @@ _BRIGGS_URBAN = {
     "F": (0.11, 0.0004, 0.08, 0.0015, -0.5),
 }
 
-_LOG_2PI = math.log(2.0 * math.pi)
+
+
+def _power(base: Array, exponent: float) -> Array:
+    """``base ** exponent`` for the static Briggs exponents, without a general ``pow``."""
+    if exponent == 0.0:
+        return jnp.ones_like(base)
+    if exponent == -0.5:
+        return jax.lax.rsqrt(base)
+    if exponent == 0.5:
+        return jnp.sqrt(base)
+    if exponent == -1.0:
+        return 1.0 / base
+    return base**exponent
 
 
 def _check(name: str, value, *, allow_zero: bool) -> None:
@@ -131,8 +144,8 @@ class GaussianPlume(AbstractPlume):
         x = jnp.asarray(downwind_distance)
         table = _BRIGGS_URBAN if self.urban else _BRIGGS_RURAL
         ay, by, az, bz, pz = table[self.stability]
-        sigma_y = ay * x * (1.0 + by * x) ** -0.5
-        sigma_z = az * x if pz == 0.0 else az * x * (1.0 + bz * x) ** pz
+        sigma_y = ay * x * jax.lax.rsqrt(1.0 + by * x)
+        sigma_z = az * x * _power(1.0 + bz * x, pz)
         return sigma_y, sigma_z
 
     def wind_coordinates(self, params: SourceParams, xy: ArrayLike) -> tuple[Array, Array]:
@@ -172,15 +185,19 @@ class GaussianPlume(AbstractPlume):
         # result is discarded), so neither branch of the final `where` can produce NaN grads.
         dist = jnp.where(downwind > self.min_distance, downwind, self.min_distance)
         sigma_y, sigma_z = self.sigmas(dist)
+        inv_sy, inv_sz = 1.0 / sigma_y, 1.0 / sigma_z
         z, h = self.sensor_height, self.release_height
-        log_vertical = jnp.logaddexp(-0.5 * ((z - h) / sigma_z) ** 2,
-                                     -0.5 * ((z + h) / sigma_z) ** 2)
-        log_c = (jnp.asarray(params.log_rate) - _LOG_2PI - jnp.log(self.wind_speed)
-                 - jnp.log(sigma_y) - jnp.log(sigma_z)
-                 - 0.5 * (crosswind / sigma_y) ** 2 + log_vertical)
-        # Double where: the exponent is only evaluated where it is used.
-        log_c = jnp.where(is_downwind, log_c, 0.0)
-        return jnp.where(is_downwind, jnp.exp(log_c), 0.0)
+        # The two ground-reflection Gaussians share a factor: exp(-(z+h)^2 / 2sz^2) =
+        # exp(-(z-h)^2 / 2sz^2) * exp(-2zh / sz^2), so one exponential holds the source term,
+        # the crosswind and the direct vertical Gaussian, and one more the reflection.
+        exponent = (jnp.asarray(params.log_rate) - 0.5 * (crosswind * inv_sy) ** 2
+                    - 0.5 * ((z - h) * inv_sz) ** 2)
+        # Double where: the exponential is only evaluated where it is used (no overflow, so
+        # no NaN gradient, from an upwind branch that is discarded).
+        exponent = jnp.where(is_downwind, exponent, 0.0)
+        reflection = 1.0 + jnp.exp(-2.0 * z * h * inv_sz**2)
+        c = jnp.exp(exponent) * reflection * (inv_sy * inv_sz / (2.0 * math.pi * self.wind_speed))
+        return jnp.where(is_downwind, c, 0.0)
 
     def mean(self, params: SourceParams, xy: ArrayLike) -> Array:
         """Mean signal: the :meth:`concentration` (g/m^3), shape ``xy.shape[:-1]``."""

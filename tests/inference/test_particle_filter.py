@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from infomarl.inference import particle_filter as pf
-from infomarl.inference.belief import ParticleBelief
 from infomarl.inference.mcmc import nuts
 from infomarl.plumes import (
     GaussianPlume,
@@ -293,12 +292,62 @@ def test_unconstrained_roundtrip():
     np.testing.assert_allclose(back.stack(), p.stack(), rtol=1e-4, atol=1e-3)
 
 
-def test_belief_from_filter_is_valid():
-    scenario, _, xy, y = simulated_release(8)
-    state = pf.init(jax.random.key(0), scenario, 128, 8)
-    state, _ = pf.run(jax.random.key(1), state, scenario, xy, y)
-    assert isinstance(state.belief, ParticleBelief)
-    np.testing.assert_allclose(state.belief.weights().sum(), 1.0, rtol=1e-5)
+def test_filter_options_are_the_one_way_options_travel():
+    scenario = linear_scenario(sigma=0.1)
+    opts = pf.FilterOptions(num_mcmc_steps=3, resampling="stratified")
+    assert hash(opts) == hash(pf.FilterOptions(num_mcmc_steps=3, resampling="stratified"))
+    assert opts.replace(move="hmc").move == "hmc" and opts.move == "rwmh"
+    state = pf.init(jax.random.key(0), scenario, 200, 4)
+    xy, y = jnp.array([1.0, 0.0]), jnp.array(1.2)
+    kernel = pf.build_kernel(opts)
+    step, team_step = kernel
+    assert kernel.team is team_step and pf.build_team_kernel(opts) is not None
+    by_options, info = jax.jit(kernel.step)(jax.random.key(1), state, scenario, xy, y)
+    assert bool(info.resampled)  # the options (stratified, K = 3) are exercised
+    assert int(info.num_mcmc_steps) == 3 * int(info.num_moves)
+    by_keywords, _ = jax.jit(pf.build_kernel(num_mcmc_steps=3, resampling="stratified"))(
+        jax.random.key(1), state, scenario, xy, y)
+    by_update, _ = pf.update(jax.random.key(1), state, scenario, xy, y, options=opts)
+    bound = pf.bind(scenario, opts)
+    by_bind, _ = jax.jit(bound.step)(jax.random.key(1), bound.init(jax.random.key(0), 200, 4),
+                                     xy, y)
+    for other in (by_keywords, by_update, by_bind):
+        np.testing.assert_allclose(other.belief.array(), by_options.belief.array(), rtol=1e-5,
+                                   atol=1e-5)
+    with pytest.raises(TypeError, match="not both"):
+        pf.build_kernel(opts, num_mcmc_steps=2)
+    with pytest.raises(TypeError, match="unknown filter option"):
+        pf.build_kernel(num_mcmc_stepz=2)
+    with pytest.raises(TypeError, match="options"):
+        pf.update(jax.random.key(1), state, scenario, xy, y, options={"num_mcmc_steps": 2})
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [({"max_mcmc_steps": 2, "num_mcmc_steps": 5}, "max_mcmc_steps"),
+     ({"jump_tolerance": 0.0}, "jump_tolerance"), ({"target_acceptance": 1.5}, "target_acc"),
+     ({"step_scale": -1.0}, "step_scale"), ({"max_tempering_stages": 0}, "max_tempering"),
+     ({"adapt_step": 1}, "adapt_step")],
+)
+def test_filter_options_validate_on_construction(kwargs, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        pf.FilterOptions(**kwargs)
+
+
+def test_adaptive_mcmc_steps_stop_between_the_bounds():
+    # After the minimum of 2 steps, moves continue while the cloud's mean squared jump still
+    # grows by > 10 % per step. RWMH jumps grow like a diffusion (~ linearly in the step count,
+    # i.e. by 1/k relative at step k) until the chains decorrelate, so the rule stops well
+    # before the cap of 40 on this 1-D Gaussian posterior (steps ~10), and never below 2.
+    scenario = linear_scenario(sigma=0.1)
+    xy = jnp.array([[1.0, 0.0], [2.0, 10.0], [1.5, 20.0]])
+    y = jnp.array([1.2, 2.7, 1.9])
+    state = pf.init(jax.random.key(0), scenario, 400, capacity=4)
+    state, infos = pf.run(jax.random.key(1), state, scenario, xy, y, num_mcmc_steps=2,
+                          max_mcmc_steps=40)
+    moves, steps = int(infos.num_moves.sum()), int(infos.num_mcmc_steps.sum())
+    assert moves >= 3
+    assert 2 * moves <= steps < 40 * moves
 
 
 def test_batch_of_measurements_with_valid_mask():
