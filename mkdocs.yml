@@ -89,6 +89,7 @@ nav:
       - infomarl.inference.information: reference/inference.information.md
       - infomarl.inference.decentralized: reference/inference.decentralized.md
       - infomarl.inference.diagnostics: reference/inference.diagnostics.md
+      - infomarl.inference.grid: reference/inference.grid.md
       - infomarl.envs: reference/envs.md
       - infomarl.policies: reference/policies.md
       - infomarl.policies.vm3ac: reference/policies.vm3ac.md
