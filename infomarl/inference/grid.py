@@ -326,6 +326,13 @@ class HitModel(eqx.Module):
         """
         return self._slice(self.log_table, jnp.asarray(cell, jnp.int32))
 
+    def hit_log_likelihood_of(self, cell: ArrayLike, hit: ArrayLike) -> Array:
+        """``log P(hit | source in s, agent in cell)`` for one hit: ``[N, ..., N]``."""
+        cell = jnp.asarray(cell, jnp.int32)
+        n = self.grid_size
+        start = [jnp.asarray(hit, jnp.int32)] + [n - cell[i] for i in range(self.dims)]
+        return jax.lax.dynamic_slice(self.log_table, start, (1,) + self.shape)[0]
+
     def conditional_entropy(self, cell: ArrayLike) -> Array:
         """Entropy (nats) of the outcome at ``cell`` given each source cell: ``[N, ..., N]``."""
         return self._slice(self.cond_entropy, jnp.asarray(cell, jnp.int32))
@@ -496,8 +503,9 @@ class GridBelief(eqx.Module):
 
     # -- summaries ---------------------------------------------------------------------------
     def probs(self) -> Array:
-        """Probabilities, the shape of ``log_probs``, summing to 1."""
-        return jnp.exp(_normalize(self.log_probs))
+        """Probabilities, the shape of ``log_probs``, summing to 1 (one pass of ``exp``)."""
+        e = jnp.exp(self.log_probs - jax.lax.stop_gradient(jnp.max(self.log_probs)))
+        return e / jnp.sum(e)
 
     def mean(self) -> Array:
         """Posterior mean ``[D]``: position (``d``) then, with a rate axis, log rate."""
@@ -590,7 +598,7 @@ class GridBelief(eqx.Module):
         if isinstance(model, HitModel):
             cell = jnp.asarray(where, jnp.int32)
             hit = jnp.clip(jnp.asarray(y, jnp.int32), 0, model.num_hits - 1)
-            return model.hit_log_likelihood(cell)[hit]
+            return model.hit_log_likelihood_of(cell, hit)
         xy = jnp.asarray(where, _float())
         means = self._scenario_means(model, xy)
         return model.sensor.log_likelihood(jnp.asarray(y, _float()), means)

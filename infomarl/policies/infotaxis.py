@@ -18,8 +18,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.special import logsumexp, xlogy
+from jax.scipy.special import xlogy
 
+from infomarl._validation import is_concrete
 from infomarl.envs.source_seeking import SeekingView, SourceSeeking, grid_moves
 from infomarl.inference.grid import GridBelief, HitModel
 from infomarl.types import Array, PRNGKey
@@ -123,55 +124,90 @@ def _space_aware_value(belief: GridBelief, model: HitModel, cells: Array,
 
 
 # -- one agent alone: all 2d moves from one window of the tables (no per-move gathers) --------
-def _neighbours(model: HitModel, window: Array) -> Array:
-    """``[..., N+2, ...]`` window around a cell -> ``[2d, ..., N, ...]`` views of its moves."""
-    n = model.grid_size
-    views = []
-    for m in grid_moves(model.dims):
-        views.append(window[(Ellipsis,) + tuple(slice(1 - m[a], 1 - m[a] + n)
-                                                 for a in range(model.dims))])
-    return jnp.stack(views)
-
-
 def _move_cells(model: HitModel, cell: Array) -> Array:
     return jnp.clip(cell + jnp.asarray(grid_moves(model.dims)), 0, model.grid_size - 1)
 
 
-def _manhattan_moves(model: HitModel, cell: Array) -> Array:
-    """``[2d, *shape]`` Manhattan distance from each neighbour of ``cell``."""
-    return jax.vmap(lambda c: _manhattan(model, c))(_move_cells(model, cell))
+# Largest static matrix (entries) the lone-agent fast path may build; beyond it (large 3-D
+# grids) agents score their moves with the general joint scores.
+_MAX_STATIC = 1 << 23
 
 
-def _spatial(model: HitModel) -> tuple[int, ...]:
-    return tuple(range(-model.dims, 0))
+def _lone_matrices(model: HitModel) -> dict[str, np.ndarray]:
+    """Static matrices of the lone-agent scores, one column per (move, hit).
+
+    Offsets ``o`` from the agent range over ``[-(N-1), N-1]^d``; the agent moving by
+    ``delta`` sees a source at offset ``o`` at offset ``o - delta``, i.e. padded table index
+    ``o - delta + N``. Columns: ``P_h(o - delta)`` (``[(2N-1)^d, 2d*H]``), the same times the
+    Manhattan distance ``|o - delta|_1`` and times ``log P_h``, and the conditional entropy
+    ``[(2N-1)^d, 2d]``.
+    """
+    n, d = model.grid_size, model.dims
+    prob = np.asarray(model.prob_table, np.float64)
+    log_p = np.asarray(model.log_table, np.float64)
+    cond = np.asarray(model.cond_entropy, np.float64)
+    ax = np.arange(-(n - 1), n)
+    offsets = np.stack(np.meshgrid(*([ax] * d), indexing="ij"), -1)  # [2N-1, ..., d]
+    cols = {"p": [], "pd": [], "plogp": [], "h": []}
+    for m in grid_moves(d):
+        sl = tuple(slice(1 - m[a], 1 - m[a] + 2 * n - 1) for a in range(d))
+        pm, lm = prob[(slice(None),) + sl], log_p[(slice(None),) + sl]
+        dist = np.abs(offsets - m).sum(-1)
+        cols["p"].append(pm.reshape(model.num_hits, -1).T)
+        cols["pd"].append((pm * dist).reshape(model.num_hits, -1).T)
+        cols["plogp"].append(np.where(pm > 0, pm * np.where(pm > 0, lm, 0.0), 0.0)
+                             .reshape(model.num_hits, -1).T)
+        cols["h"].append(cond[sl].reshape(-1, 1))
+    dt = jnp.result_type(float)
+    return {k: jnp.asarray(np.concatenate(v, 1), dt) for k, v in cols.items()}
+
+
+def _lone_ok(model: HitModel) -> bool:
+    """Whether the fast path applies: a concrete model (closed over, not traced) whose static
+    matrices are not too large."""
+    size = (2 * model.grid_size - 1) ** model.dims * 2 * model.dims * model.num_hits
+    return is_concrete(model.prob_table) and size <= _MAX_STATIC
+
+
+def _around(model: HitModel, x: Array, cell: Array) -> Array:
+    """``x`` (a grid array) at offsets ``[-(N-1), N-1]^d`` from ``cell``, 0 off the grid,
+    flattened: ``[(2N-1)^d]``."""
+    n = model.grid_size
+    padded = jnp.pad(x, n - 1)
+    return jax.lax.dynamic_slice(padded, tuple(cell), (2 * n - 1,) * model.dims).reshape(-1)
 
 
 def _eig_alone(belief: GridBelief, model: HitModel, cell: Array) -> Array:
-    """Exact EIG (nats) of each of the ``2d`` moves of a lone agent: ``[2d]``."""
-    _, prob, cond = model.windows(cell)
-    lik, hc = _neighbours(model, prob), _neighbours(model, cond)  # [2d, H, *], [2d, *]
+    """Exact EIG (nats) of each of the ``2d`` moves of a lone agent: ``[2d]``.
+
+    The belief, seen from the agent, is contracted with static tables (one matrix product
+    for all moves and hits: no per-move gathers of the likelihood).
+    """
+    mats = _lone_matrices(model)
     p = belief.probs()
-    cells = _move_cells(model, cell)
-    pf = p[tuple(cells.T)]
-    ph = jnp.sum(lik * p, _spatial(model))  # [2d, H]
-    return (-xlogy(pf, pf) - jnp.sum(xlogy(ph, ph), -1)
-            - jnp.sum(hc * p, _spatial(model)))
+    w = _around(model, p, cell)
+    ph = (w @ mats["p"]).reshape(2 * model.dims, model.num_hits)
+    hc = w @ mats["h"]
+    pf = p[tuple(_move_cells(model, cell).T)]
+    return -xlogy(pf, pf) - jnp.sum(xlogy(ph, ph), -1) - hc
 
 
 def _space_aware_alone(belief: GridBelief, model: HitModel, cell: Array) -> Array:
-    """Space-aware infotaxis' value (lower is better) of each move of a lone agent: ``[2d]``."""
-    log_w, prob, _ = model.windows(cell)
-    log_lik, lik = _neighbours(model, log_w), _neighbours(model, prob)  # [2d, H, *]
-    log_p = belief.log_probs - logsumexp(belief.log_probs)
-    p = jnp.exp(log_p)
-    q = lik * p
-    axes = _spatial(model)
-    po = jnp.sum(q, axes)  # [2d, H]
+    """Space-aware infotaxis' value (lower is better) of each move of a lone agent: ``[2d]``.
+
+    Per move and hit ``h``: ``p(h) = sum_s p P_h``, ``D_h = sum_s p P_h dist / p(h)`` and
+    ``sum_s q log q = sum_s p log p P_h + sum_s p P_h log P_h`` (``q = p P_h``), each a matrix
+    product of the belief (or ``p log p``) seen from the agent with static tables.
+    """
+    mats = _lone_matrices(model)
+    p = belief.probs()
+    w = _around(model, p, cell)
+    wlw = _around(model, xlogy(p, p), cell)
+    shape = (2 * model.dims, model.num_hits)
+    po = (w @ mats["p"]).reshape(shape)
     safe = jnp.where(po > 0, po, 1.0)
-    dist = _manhattan_moves(model, cell)[:, None].astype(q.dtype)
-    d_o = jnp.sum(q * dist, axes) / safe
-    # sum_s q log q with log q = log p + log P: no logarithm per atom and outcome.
-    s_o = jnp.sum(jnp.where(q > 0, q * (log_p + log_lik), 0.0), axes)
+    d_o = (w @ mats["pd"]).reshape(shape) / safe
+    s_o = (wlw @ mats["p"] + w @ mats["plogp"]).reshape(shape)
     h_o = (jnp.log(safe) - s_o / safe) / math.log(2.0)
     value = d_o + 2.0 ** (h_o - 1.0) - 0.5
     value = jnp.where(value > 0, jnp.log2(jnp.where(value > 0, value, 1.0)), value)
@@ -199,7 +235,7 @@ def _sequential(score_fn, higher_is_better: bool = True, alone_fn=None):
             def one(c, belief=belief, mask=mask, i=i, chosen=chosen):
                 return score_fn(belief, env.model, chosen.at[i].set(c), mask)
 
-            if i == 0 and alone_fn is not None:
+            if i == 0 and alone_fn is not None and _lone_ok(env.model):
                 score = alone_fn(belief, env.model, views.position[i])
             else:
                 score = jax.vmap(one)(cand)
