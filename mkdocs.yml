@@ -8,7 +8,7 @@ exclude_docs: |
   /_griffe/
   /_hooks/
 hooks:
-  - docs/_hooks/notebook_links.py
+  - docs/_hooks/tutorials.py
 
 theme:
   name: material
@@ -68,7 +68,8 @@ validation:
   unrecognized_links: warn
   anchors: warn
 
-# docs/tutorials is a link to ../notebooks: every notebook there renders with its outputs.
+# docs/tutorials is a link to ../notebooks: every notebook there renders with its outputs and
+# is listed under Tutorials (docs/_hooks/tutorials.py adds the ones not named below).
 # docs/reference/*.md hold one `::: module.path` directive each; add a module = add a file
 # and a line below.
 nav:
