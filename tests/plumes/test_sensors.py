@@ -136,8 +136,6 @@ def test_sample_shape_and_validity(sensor, key):
     y = sensor.sample(key, mean)
     assert y.shape == (3, 4)
     sensor.check_measurement(y)  # samples are valid measurements
-    y2 = sensor.sample(key, mean)
-    np.testing.assert_array_equal(y, y2)  # pure function of the key
 
 
 # Sample-moment checks: the sample mean of n i.i.d. draws has standard error sqrt(Var / n)

@@ -43,7 +43,8 @@ KL_METHODS = ("auto", "exact", "gaussian", "knn")
 def gaussian_entropy(cov: ArrayLike) -> Array:
     """Differential entropy of a Gaussian, ``0.5 * log det(2 pi e cov)`` (nats).
 
-    numpyro's ``MultivariateNormal.entropy``.
+    numpyro's ``MultivariateNormal.entropy``, in a cached jitted function (one compilation per
+    shape rather than one per eager operation).
 
     Args:
         cov: covariance ``[..., d, d]`` (symmetric positive definite).
@@ -59,6 +60,7 @@ def gaussian_entropy(cov: ArrayLike) -> Array:
     return _gaussian_entropy(check_cov("cov", cov))
 
 
+@jax.jit
 def _gaussian_entropy(cov: Array) -> Array:
     return dist.MultivariateNormal(covariance_matrix=cov).entropy()
 
@@ -69,7 +71,7 @@ def gaussian_kl(mean_p: ArrayLike, cov_p: ArrayLike, mean_q: ArrayLike,
 
     ``0.5 [tr(Sq^-1 Sp) + (mq - mp)^T Sq^-1 (mq - mp) - d + log det Sq - log det Sp]``,
     numpyro's ``kl_divergence`` of two ``MultivariateNormal`` (Cholesky solves), clipped at 0
-    against rounding.
+    against rounding, in a cached jitted function.
 
     Args:
         mean_p, mean_q: means ``[..., d]``.
@@ -89,6 +91,7 @@ def gaussian_kl(mean_p: ArrayLike, cov_p: ArrayLike, mean_q: ArrayLike,
     return _gaussian_kl(mean_p, cov_p, mean_q, cov_q)
 
 
+@jax.jit
 def _gaussian_kl(mean_p: Array, cov_p: Array, mean_q: Array, cov_q: Array) -> Array:
     p = dist.MultivariateNormal(mean_p, covariance_matrix=cov_p)
     q = dist.MultivariateNormal(mean_q, covariance_matrix=cov_q)
