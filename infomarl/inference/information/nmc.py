@@ -122,15 +122,16 @@ def nmc_eig(key: PRNGKey, model, design, num_outer: int, num_inner: int,
     with ``numpyro.handlers`` (``substitute`` the latents, ``condition`` the observation,
     ``trace``), so masks and scales in the model apply.
 
-    One pool of inner draws serves every outer sample (as pyro's ``nmc_eig`` with
-    ``independent_priors=True``): ``N + M`` prior draws instead of ``N (M + 1)``, and the
-    ``N x M`` likelihood table is one batched computation in which whatever depends on
-    ``theta'_m`` alone is computed once per draw. The pool makes the outer terms dependent, but
-    its first-order effect on their average vanishes (``E_y[p(y | theta') / p(y)] = 1`` for every
-    ``theta'``), leaving ``O(1/(N M))`` on top of the outer variance: ``stderr``, the sample
-    standard deviation of the terms over ``sqrt(N)``, stays the standard error (on the
-    linear-Gaussian case the spread of 200 estimates at ``N = 1000``, ``M = 200`` was 0.037
-    against a mean ``stderr`` of 0.039).
+    One pool of inner draws serves every outer sample (as in pyro's ``nmc_eig``, which reuses
+    its ``M`` inner draws for all ``N`` outer ones): ``N + M`` prior draws instead of
+    ``N (M + 1)``, and the ``N x M`` likelihood table is one batched computation in which
+    whatever depends on ``theta'_m`` alone is computed once per draw. The pool makes the outer
+    terms dependent, but its first-order effect on their average vanishes
+    (``E_y[p(y | theta') / p(y)] = 1`` for every ``theta'``), leaving ``O(1/(N M))`` on top of
+    the outer variance: ``stderr``, the sample standard deviation of the terms over
+    ``sqrt(N)``, stays the standard error (on the linear-Gaussian case of the tests, the spread
+    of 40 estimates at ``N = 6500``, ``M = 1995`` was 0.0152 against a mean ``stderr`` of
+    0.0147, and of 100 at ``N = 1000``, ``M = 200`` 0.042 against 0.039).
 
     Bias: the inner log-mean is biased low by Jensen's inequality, so the estimate is biased
     *high*, by ``E_y[Var_theta p(y | theta) / (2 M p(y)^2)] + O(1/M^2)``, i.e. ``O(1/M)``; the
