@@ -12,7 +12,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from infomarl._validation import check_positive_int
 from infomarl.envs.source_seeking import SeekingState, SourceSeeking
@@ -124,13 +124,33 @@ def _init(key: PRNGKey, env: SourceSeeking, num_slots: int, num_episodes: int) -
                   jnp.zeros((num_episodes,), bool), zeros, zeros, jnp.zeros((), jnp.int32))
 
 
+def _compact(carry: _Carry, num_episodes: int, factor: int = 8) -> _Carry:
+    """Once every episode is handed out and at most ``1/factor`` of the slots still run, move
+    those to ``factor`` times fewer slots (the straggling episodes then cost that much less;
+    ``advance`` compiles once per slot count). Outcomes are unchanged: each episode's keys
+    depend only on its index."""
+    slots = carry.episode.shape[0]
+    if slots < factor or int(carry.next_episode) < num_episodes:
+        return carry
+    live = np.flatnonzero(np.asarray(carry.episode) < num_episodes)
+    small = slots // factor
+    if live.size > small:
+        return carry
+    idx = np.concatenate([live, np.full(small - live.size, live[0] if live.size else 0)])
+    idle = jnp.arange(small) >= live.size
+    state = jax.tree.map(lambda v: v[idx], carry.state)
+    episode = jnp.where(idle, num_episodes, carry.episode[idx])
+    return carry._replace(state=state, episode=episode)
+
+
 def run_episodes(key: PRNGKey, env: SourceSeeking, policy: SeekingHeuristic,
                  num_episodes: int, *, batch: int = 256, chunk: int = 8,
                  progress: bool = False, advance=None) -> EpisodeResults:
     """Run ``num_episodes`` episodes to their ends on ``batch`` parallel slots (``vmap``).
 
     Slots run episodes back to back (see :func:`make_advance`), in jitted chunks of ``chunk``
-    steps, until every episode has found the source or reached ``env.max_steps``. Episode
+    steps, until every episode has found the source or reached ``env.max_steps``; the last,
+    straggling episodes move to 8x (then 64x) fewer slots. Episode
     ``e``'s randomness comes from ``fold_in(key, e)``, so results do not depend on ``batch``
     or ``chunk``.
 
@@ -159,6 +179,7 @@ def run_episodes(key: PRNGKey, env: SourceSeeking, policy: SeekingHeuristic,
         now = int(carry.finished)
         bar.update(now - done)
         done = now
+        carry = _compact(carry, num_episodes)
     wall = time.perf_counter() - start
     bar.close()
     arrival = np.asarray(carry.arrival)
