@@ -290,3 +290,22 @@ def test_bad_input():
         b.to_particles()
     with pytest.raises(TypeError, match="Scenario"):
         GridBelief.from_prior(m, (4, 4))
+
+
+def test_hit_model_from_the_library_scenario():
+    sc = _scenario()  # IsotropicPlume with wind towards 0.3 rad, PoissonSensor(dt=2)
+    m = HitModel.from_scenario(sc, grid_size=15, spacing=1.0)
+    p = np.asarray(m.prob_table)  # [H, 31, 31], offset o = source - agent at o + N
+    total = p.sum(0)
+    off = np.ones_like(total, bool)
+    off[15, 15] = False
+    np.testing.assert_allclose(total[off], 1.0, rtol=1e-5)  # a pmf at every other offset
+    assert np.all(p[:, 15, 15] == 0)  # the agent's own cell: found, no hit
+    mean = np.tensordot(np.arange(m.num_hits), p, 1)
+    # Downwind of the source (agent at +x from it: offset -x) gets more hits than upwind.
+    assert mean[15 - 3, 15] > mean[15 + 3, 15]
+    assert abs(float(np.asarray(m.initial_hit_probs).sum()) - 1) < 1e-5
+    with pytest.raises(TypeError, match="PoissonSensor"):
+        HitModel.from_scenario(_scenario(ThresholdSensor(threshold=0.1)), 15, 1.0)
+    with pytest.raises(ValueError, match="grid_size"):
+        HitModel.from_scenario(sc, 14, 1.0)
