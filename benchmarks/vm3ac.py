@@ -1,16 +1,19 @@
-"""VM3-AC against its MASAC baseline: throughput, learning curves, returns, coordination.
+"""VM3-AC against MASAC: matrix games, a short MPE budget with throughput, SMAX win rates.
 
-On JaxMARL's ``MPE_simple_spread_v3`` (3 agents, continuous actions, 25-step episodes, time-limit
-truncation bootstrapped) both learners train 3 seeds (vmapped) for the same number of env
-steps; reported: env steps/s and gradient updates/s (wall time of the jitted chunks after the
-first, which includes compilation), the cost of the MI term (VM3-AC time / MASAC time), the
-learning curves (PNG), and the final mean per-agent return of 100 evaluation episodes per seed
-with ``z = 0`` and with the shared-seed latent (the execution ablation), next to a uniform
-random policy's on the same env. On the three MatrixGames, 8 seeds each: how many seeds end
-with the optimal joint action (greedy, ``z = 0``) for VM3-AC and for MASAC.
+- **Matrix games** (climbing; penalty ``k`` in -10, -50, -100), the matrix preset, ``SEEDS``
+  seeds: for MASAC, VM3-AC ``mi_bound="paper"`` and ``"marginal"``, how many seeds end with an
+  optimal greedy joint action at ``z = 0`` and at the critic-chosen ``z*``, the expected payoff
+  of the sampled behaviour (latent and actions drawn), the critic's largest error against the
+  payoff table, and the actual MI between the two agents' actions. One compilation per
+  algorithm: the four games and the seeds are vmapped together (the payoff table is an input).
+- **MPE** ``simple_spread`` (JaxMARL, 3 agents, continuous): the MPE preset for a short budget
+  of ``MPE_STEPS`` env steps per seed (the issue's 10^6 do not fit this CPU), 2 seeds vmapped:
+  final mean per-agent return of 50 evaluation episodes per seed (``z = 0`` and ``z*``), and
+  throughput after compilation (env steps/s with updates, time per update, VM3-AC / MASAC).
+- **SMAX** ``3m`` and ``2s3z`` (JaxMARL, heuristic enemy): win rate of 32 evaluation episodes
+  per seed after ``SMAX_STEPS`` env steps per seed, MASAC and VM3-AC (marginal).
 
-``python -m benchmarks vm3ac`` (or ``python -m benchmarks.vm3ac --out DIR``) prints one JSON
-line; the PNG goes to ``benchmarks/results/vm3ac_learning_curves.png`` by default.
+``python -m benchmarks vm3ac [--parts matrix,mpe,smax]`` prints one JSON line.
 """
 
 from __future__ import annotations
@@ -19,151 +22,175 @@ import argparse
 import math
 import sys
 import time
-from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from benchmarks._common import emit
 from infomarl.envs import MatrixGame
-from infomarl.plotting import plot_learning_curves
+from infomarl.envs.matrix_game import payoff_matrix
 from infomarl.policies import vm3ac
+from infomarl.policies.vm3ac import losses
 
+SEEDS = 16
+GAMES = (("climbing", None), ("penalty", -10.0), ("penalty", -50.0), ("penalty", -100.0))
+ALGOS = {"masac": ("masac", {}), "vm3ac_paper": ("vm3ac", {"mi_bound": "paper"}),
+         "vm3ac_marginal": ("vm3ac", {"mi_bound": "marginal"})}
 MPE = "MPE_simple_spread_v3"
-SEEDS = 3
-NUM_ENVS = 8
-STEPS_PER_CHUNK = 100
-NUM_CHUNKS = 40  # 40 x 100 x 8 = 32 000 env steps and 4 000 updates per seed
-EVAL_EPISODES = 100
-MATRIX_SEEDS = 8
-
-
-def _mpe_config(algorithm: str) -> vm3ac.VM3ACConfig:
-    kw = dict(total_steps=NUM_CHUNKS * STEPS_PER_CHUNK * NUM_ENVS, num_envs=NUM_ENVS,
-              steps_per_chunk=STEPS_PER_CHUNK, batch_size=256, buffer_size=50_000,
-              learning_starts=2_000, bootstrap="truncation", hidden=(64, 64))
-    return vm3ac.VM3ACConfig(**kw) if algorithm == "vm3ac" else vm3ac.masac_config(**kw)
+MPE_STEPS, MPE_SEEDS = 40_000, 2
+SMAX_STEPS, SMAX_SEEDS = 20_000, 2
 
 
 def _ci95(x) -> list[float]:
     x = np.asarray(x, float)
-    half = 1.96 * x.std(ddof=1) / math.sqrt(x.size)
+    half = 1.96 * x.std(ddof=1) / math.sqrt(x.size) if x.size > 1 else float("nan")
     return [float(x.mean() - half), float(x.mean() + half)]
 
 
-def _random_returns(env, key, episodes: int) -> np.ndarray:
-    """Mean per-agent return of uniform random actions, one value per episode."""
-    agents = env.agents
+def _matrix(name: str) -> dict:
+    algorithm, extra = ALGOS[name]
+    cfg = vm3ac.preset("matrix", algorithm, **extra)
+    env0 = MatrixGame("climbing")
+    tables = jnp.stack([jnp.asarray(payoff_matrix(g, k=k if k is not None else -10.0))
+                        for g, k in GAMES])
 
-    def episode(k):
-        key_reset, key_loop = jax.random.split(k)
-        obs, state = env.reset(key_reset)
+    def _train_on(key, table):
+        env = eqx.tree_at(lambda e: e.payoff, env0, table)
+        return vm3ac.make_train(cfg, env)(key)
 
-        def body(c, kk):
-            state, total, done = c
-            key_act, key_step = jax.random.split(kk)
-            acts = {a: env.action_space(a).sample(ka)
-                    for a, ka in zip(agents, jax.random.split(key_act, len(agents)),
-                                     strict=True)}
-            _, state, rewards, dones, _ = env.step(key_step, state, acts)
-            r = jnp.mean(jnp.stack([rewards[a] for a in agents]))
-            total = total + jnp.where(done, 0.0, r)
-            return (state, total, done | dones["__all__"]), None
+    keys = jax.random.split(jax.random.key(1), SEEDS)
+    run = jax.jit(jax.vmap(jax.vmap(_train_on, in_axes=(0, None)), in_axes=(None, 0)))
+    t0 = time.perf_counter()
+    state, metrics = run(keys, tables)
+    jax.block_until_ready(metrics)
+    seconds = time.perf_counter() - t0
+    obs = jnp.ones((2, 1))
+    enc_all = jax.nn.one_hot(jnp.array([[i, j] for i in range(3) for j in range(3)]), 3)
+    out = {"seconds_incl_compile": seconds}
+    for g, (game, k) in enumerate(GAMES):
+        pay = np.asarray(tables[g])
+        best_value = pay.max()
+        res = {"optimal_z0": 0, "optimal_zstar": 0, "sampled_payoff": [], "critic_max_error": [],
+               "mi_actions": [], "mi_latent": []}
+        for s in range(SEEDS):
+            pol = jax.tree.map(lambda x, g=g, s=s: x[g, s], state.params.policy)
+            crit = jax.tree.map(lambda x, g=g, s=s: x[g, s], state.params.critics)
+            for mode, key_name in ((None, "optimal_z0"), ("best", "optimal_zstar")):
+                a = vm3ac.act(pol, obs, mode)
+                res[key_name] += int(pay[int(a[0]), int(a[1])] >= best_value)
+            zs, lw = vm3ac.mixture_latents(jax.random.key(s), pol.zero_latent(), pol.latent,
+                                           pol.z_size, 64)
+            probs = np.asarray(losses.mixture_probs(pol, obs, zs, None), float)  # [M, 2, 3]
+            w = np.exp(np.asarray(lw))
+            res["sampled_payoff"].append(float(np.einsum("m,ma,mb,ab->", w, probs[:, 0],
+                                                         probs[:, 1], pay)))
+            q = jax.vmap(lambda e, c=crit: jnp.min(losses.q_values(c, jnp.ones(2), e)))(enc_all)
+            res["critic_max_error"].append(float(np.max(np.abs(np.asarray(q) / cfg.reward_scale
+                                                               - pay.reshape(-1)))))
+            res["mi_actions"].append(float(metrics["mi_actions"][g, s, -1]))
+            res["mi_latent"].append(float(metrics["mi_latent"][g, s, -1]))
+        for key_name in ("sampled_payoff", "critic_max_error", "mi_actions", "mi_latent"):
+            vals = res[key_name]
+            res[key_name] = {"mean": float(np.mean(vals)), "ci95": _ci95(vals)}
+        out[f"{game}{'' if k is None else f'_k{int(k)}'}"] = res
+    return out
 
-        (_, total, _), _ = jax.lax.scan(body, (state, 0.0, False),
-                                        jax.random.split(key_loop, env.max_steps + 1))
-        return total
 
-    return np.asarray(jax.jit(jax.vmap(episode))(jax.random.split(key, episodes)))
-
-
-def _train_mpe(env, algorithm: str) -> dict:
-    config = _mpe_config(algorithm)
-    trainer = vm3ac.make_trainer(config, env)
-    init, chunk = jax.jit(jax.vmap(trainer.init)), jax.jit(jax.vmap(trainer.chunk))
-    start = time.perf_counter()
-    state = init(jax.random.split(jax.random.key(0), SEEDS))
+def _train_timed(cfg, env, seeds: int):
+    trainer = vm3ac.make_trainer(cfg, env)
+    init = jax.jit(jax.vmap(trainer.init))
+    chunk = jax.jit(jax.vmap(trainer.chunk))
+    finalize = jax.jit(jax.vmap(trainer.finalize))
+    t0 = time.perf_counter()
+    state = init(jax.random.split(jax.random.key(0), seeds))
     state, m = chunk(state)
     jax.block_until_ready(m)
-    compile_s = time.perf_counter() - start
+    compile_s = time.perf_counter() - t0
     rows, times = [jax.device_get(m)], []
     for _ in range(trainer.num_chunks - 1):
-        t0 = time.perf_counter()
+        t1 = time.perf_counter()
         state, m = chunk(state)
-        m = jax.device_get(m)
-        times.append(time.perf_counter() - t0)
-        rows.append(m)
+        rows.append(jax.device_get(m))
+        times.append(time.perf_counter() - t1)
+    state = finalize(state)
     run_s = float(np.sum(times))
-    steps = np.asarray([r["env_steps"][0] for r in rows], float)
-    curve = np.stack([np.asarray(r["mean_return"], float) for r in rows], axis=1)  # [S, T]
-    timed_chunks = len(times)
-    env_steps = timed_chunks * config.steps_per_chunk_total * SEEDS
-    updates = timed_chunks * config.steps_per_chunk * config.updates_per_step * SEEDS
-    out = {"compile_and_first_chunk_s": compile_s, "train_s_after_compile": run_s,
-           "env_steps_per_s": env_steps / run_s, "updates_per_s": updates / run_s,
-           "env_steps_per_seed": int(steps[-1]), "updates_per_seed":
-           trainer.num_chunks * config.steps_per_chunk * config.updates_per_step,
-           "last_chunk_train_return_per_seed": curve[:, -1].tolist()}
-    for mode in ("zero", "shared") if config.latent_dim else ("zero",):
-        rets = [np.asarray(vm3ac.evaluate(jax.random.key(100 + s),
-                                          jax.tree.map(lambda x, s=s: x[s],
-                                                       state.params.policy),
-                                          env, EVAL_EPISODES, mode=mode))
-                for s in range(SEEDS)]
-        allr = np.concatenate(rets)
-        out[f"eval_return_{mode}"] = float(allr.mean())
-        out[f"eval_return_{mode}_ci95"] = _ci95(allr)
-        out[f"eval_return_{mode}_per_seed"] = [float(r.mean()) for r in rets]
-    return {"figures": out, "curve": (steps, curve)}
+    steps = len(times) * cfg.steps_per_chunk_total * seeds
+    updates = len(times) * cfg.steps_per_chunk * cfg.updates_per_step * seeds
+    return state, rows, {"compile_and_first_chunk_s": compile_s, "train_s_after_compile": run_s,
+                         "env_steps_per_s": steps / run_s if run_s else None,
+                         "ms_per_update_per_seed": 1e3 * run_s / updates if updates else None}
 
 
-def _matrix(game: str, algorithm: str) -> dict:
-    env = MatrixGame(game)
-    kw = dict(total_steps=4800, num_envs=16, steps_per_chunk=75, batch_size=64,
-              buffer_size=2000, learning_starts=320, hidden=(32,), gamma=0.0, actor_lr=3e-3,
-              critic_lr=3e-3, q_lr=3e-3, alpha_lr=3e-3, alpha=0.5)
-    config = (vm3ac.VM3ACConfig(beta_mi=0.5, latent_dim=4, **kw) if algorithm == "vm3ac"
-              else vm3ac.masac_config(**kw))
-    state, _ = jax.jit(jax.vmap(vm3ac.make_train(config, env)))(
-        jax.random.split(jax.random.key(1), MATRIX_SEEDS))
-    payoffs = []
-    for s in range(MATRIX_SEEDS):
-        policy = jax.tree.map(lambda x, s=s: x[s], state.params.policy)
-        o = env.options(vm3ac.act(policy, jnp.ones((2, 1))))
-        payoffs.append(float(env.payoff[o[0], o[1]]))
-    return {"optimal_seeds": int(sum(p >= env.optimal_value for p in payoffs)),
-            "greedy_payoff_per_seed": payoffs}
+def _evaluate(state, env, seeds, episodes, modes=("zero", "best")):
+    out = {}
+    for mode in modes:
+        rets, wins = [], []
+        for s in range(seeds):
+            pol = jax.tree.map(lambda x, s=s: x[s], state.params.policy)
+            r = vm3ac.evaluate_episodes(jax.random.key(100 + s), pol, env, episodes, mode=mode,
+                                        max_steps=200)
+            rets.append(np.asarray(r.returns))
+            wins.append(np.asarray(r.won, float))
+        allr, allw = np.concatenate(rets), np.concatenate(wins)
+        out[mode] = {"mean_return": float(allr.mean()), "ci95": _ci95(allr),
+                     "per_seed": [float(r.mean()) for r in rets],
+                     "win_rate": float(allw.mean()),
+                     "win_rate_per_seed": [float(w.mean()) for w in wins]}
+    return out
+
+
+def _mpe() -> dict:
+    import jaxmarl
+
+    env = jaxmarl.make(MPE, action_type="Continuous")
+    out = {"env": MPE, "env_steps_per_seed": MPE_STEPS, "seeds": MPE_SEEDS}
+    for name, (algorithm, extra) in ALGOS.items():
+        if name == "vm3ac_paper":
+            continue  # one compilation fewer: the marginal bound is the default
+        cfg = vm3ac.preset("mpe", algorithm, total_steps=MPE_STEPS, buffer_size=MPE_STEPS,
+                           learning_starts=5_000, **extra)
+        state, rows, timing = _train_timed(cfg, env, MPE_SEEDS)
+        out[name] = {**timing, **_evaluate(state, env, MPE_SEEDS, 50),
+                     "last_chunk_train_return": [float(x) for x in rows[-1]["mean_return"]]}
+    out["vm3ac_over_masac_time_per_update"] = (
+        out["vm3ac_marginal"]["ms_per_update_per_seed"]
+        / out["masac"]["ms_per_update_per_seed"])
+    return out
+
+
+def _smax() -> dict:
+    from infomarl.experiments.train import make_env
+
+    out = {"env_steps_per_seed": SMAX_STEPS, "seeds": SMAX_SEEDS}
+    for map_name in ("3m", "2s3z"):
+        env = make_env(f"smax:{map_name}")
+        res = {}
+        for name in ("masac", "vm3ac_marginal"):
+            algorithm, extra = ALGOS[name]
+            cfg = vm3ac.preset("smax", algorithm, total_steps=SMAX_STEPS,
+                               buffer_size=SMAX_STEPS, learning_starts=2_000, **extra)
+            state, rows, timing = _train_timed(cfg, env, SMAX_SEEDS)
+            res[name] = {**timing, **_evaluate(state, env, SMAX_SEEDS, 32, ("best",)),
+                         "last_chunk_train_win_rate": [float(x) for x in rows[-1]["win_rate"]]}
+        out[map_name] = res
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.vm3ac")
-    parser.add_argument("--out", default=str(Path(__file__).parent / "results"))
+    parser.add_argument("--parts", default="matrix,mpe,smax")
     args = parser.parse_args(argv or [])
-    import jaxmarl
-
-    env = jaxmarl.make(MPE, action_type="Continuous")
-    figures = {"env": MPE, "agents": env.num_agents, "episode_steps": env.max_steps,
-               "seeds": SEEDS, "num_envs": NUM_ENVS, "batch_size": 256,
-               "hidden": [64, 64], "eval_episodes_per_seed": EVAL_EPISODES}
+    parts = args.parts.split(",")
+    figures = {"device": jax.devices()[0].device_kind, "seeds_matrix": SEEDS}
     start = time.perf_counter()
-    curves = {}
-    for algorithm in ("vm3ac", "masac"):
-        res = _train_mpe(env, algorithm)
-        figures[algorithm] = res["figures"]
-        curves[algorithm] = res["curve"]
-    rnd = _random_returns(env, jax.random.key(7), EVAL_EPISODES * SEEDS)
-    figures["random_policy_return"] = float(rnd.mean())
-    figures["random_policy_return_ci95"] = _ci95(rnd)
-    figures["mi_cost_time_ratio_vm3ac_over_masac"] = (
-        figures["vm3ac"]["train_s_after_compile"] / figures["masac"]["train_s_after_compile"])
-    png = plot_learning_curves(Path(args.out) / "vm3ac_learning_curves.png", curves,
-                               title=f"{MPE}, continuous, {SEEDS} seeds")
-    figures["learning_curve_png"] = str(png)
-    matrix = {}
-    for game in ("climbing", "penalty", "same"):
-        matrix[game] = {a: _matrix(game, a) for a in ("vm3ac", "masac")}
-    figures["matrix_games"] = {"seeds": MATRIX_SEEDS, "env_steps_per_seed": 4800, **matrix}
+    if "matrix" in parts:
+        figures["matrix"] = {name: _matrix(name) for name in ALGOS}
+    if "mpe" in parts:
+        figures["mpe"] = _mpe()
+    if "smax" in parts:
+        figures["smax"] = _smax()
     figures["total_s"] = time.perf_counter() - start
     emit("vm3ac", figures)
 

@@ -44,7 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("--out", default="results", help="output folder (default results/)")
     loc.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
-    env_help = ("matrix:climbing|penalty|same, plume, jaxmarl:NAME (e.g. "
+    env_help = ("matrix:climbing|penalty|same, plume, smax:MAP (JaxMARL's SMAX against its "
+                "heuristic enemy, e.g. smax:3m, smax:2s3z), jaxmarl:NAME (e.g. "
                 "jaxmarl:MPE_simple_spread_v3) or pettingzoo:MODULE (e.g. "
                 "pettingzoo:mpe2.simple_spread_v4)")
     tr = sub.add_parser(
@@ -64,7 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--checkpoint-every", type=int, default=10, metavar="CHUNKS",
                     help="chunks between checkpoints (default 10)")
     tr.add_argument("--learner-kwargs", default="{}", metavar="JSON",
-                    help="VM3ACConfig overrides, a JSON object (e.g. '{\"batch_size\": 64}')")
+                    help="VM3ACConfig overrides of the env family's preset, a JSON object "
+                         "(e.g. '{\"batch_size\": 64, \"mi_bound\": \"paper\"}')")
     tr.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
     ev = sub.add_parser(
@@ -76,9 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--env-kwargs", default="{}", metavar="JSON",
                     help="constructor arguments of the env, a JSON object")
     ev.add_argument("--episodes", type=int, default=100, help="episodes per seed (default 100)")
-    ev.add_argument("--mode", default="zero", choices=("zero", "shared", "sample"),
-                    help="latent at execution: z = 0 (default), a shared-seed sequence, or "
-                         "sampled (the training behaviour)")
+    ev.add_argument("--mode", default="zero", choices=("zero", "best", "shared", "sample"),
+                    help="latent at execution: z = 0 (default), the critic-chosen z* (best), "
+                         "a shared-seed sequence, or sampled (the training behaviour)")
     ev.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     ev.add_argument("--out", default="results", help="output folder (default results/)")
 
@@ -200,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
             seed=args.seed, progress=not args.no_progress)
         try:
             summary = run_train(run)
-        except (ValueError, TypeError) as err:
+        except (ValueError, TypeError, ImportError) as err:
             parser.error(str(err))
         finals = summary["final_mean_return_per_seed"]
         shown = ", ".join("-" if f is None else f"{f:.3f}" for f in finals)
@@ -218,13 +220,15 @@ def main(argv: list[str] | None = None) -> int:
                                    out=args.out, mode=args.mode, seed=args.seed,
                                    env_kwargs=_json_object(parser, "--env-kwargs",
                                                            args.env_kwargs))
-        except (ValueError, TypeError) as err:
+        except (ValueError, TypeError, ImportError) as err:
             parser.error(str(err))
         lo, hi = summary["ci95"]
         interval = "n/a" if lo is None else f"[{lo:.3f}, {hi:.3f}]"
         print(f"{summary['algorithm']} on {summary['env']} ({summary['mode']} latent): mean "
               f"per-agent return {summary['mean_return']:.3f}, 95% interval {interval}, "
               f"{summary['episodes']} episodes")
+        if "win_rate" in summary:
+            print(f"win rate {summary['win_rate']:.3f}")
         from pathlib import Path
 
         print(f"wrote {Path(args.out) / 'evaluation.json'}")

@@ -8,6 +8,7 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from infomarl.envs.base import Box, Discrete, MultiAgentEnv
+from infomarl.envs.spec import EnvSpec, VectorStep, convert_space, env_spec
 
 __all__ = ["to_pettingzoo", "JaxParallelEnv", "from_pettingzoo", "PettingZooEnv"]
 
@@ -104,20 +105,6 @@ def to_pettingzoo(env: MultiAgentEnv) -> JaxParallelEnv:
     return JaxParallelEnv(env)
 
 
-def _our_space(space, what: str):
-    """A gymnasium ``Discrete`` / ``Box`` (uniform bounds) as ours; anything else raises."""
-    if isinstance(space, gymnasium.spaces.Discrete):
-        if int(space.start) != 0:
-            raise TypeError(f"unsupported {what}: Discrete with start={int(space.start)}")
-        return Discrete(int(space.n))
-    if isinstance(space, gymnasium.spaces.Box):
-        low, high = np.unique(space.low), np.unique(space.high)
-        if low.size != 1 or high.size != 1:
-            raise TypeError(f"unsupported {what}: a Box with per-dimension bounds")
-        return Box(float(low[0]), float(high[0]), tuple(int(s) for s in space.shape))
-    raise TypeError(f"unsupported {what} {type(space).__name__}; Discrete and Box are supported")
-
-
 class PettingZooEnv:
     """A PettingZoo ``ParallelEnv`` as an env the learners train on through a host loop.
 
@@ -139,10 +126,10 @@ class PettingZooEnv:
         self.agents = tuple(parallel_env.possible_agents)
         if not self.agents:
             raise ValueError("`parallel_env` has no possible_agents")
-        self._observation_spaces = {a: _our_space(parallel_env.observation_space(a),
+        self._observation_spaces = {a: convert_space(parallel_env.observation_space(a),
                                                   f"observation space of {a!r}")
                                     for a in self.agents}
-        self._action_spaces = {a: _our_space(parallel_env.action_space(a),
+        self._action_spaces = {a: convert_space(parallel_env.action_space(a),
                                              f"action space of {a!r}") for a in self.agents}
         self._gym_action_spaces = {a: parallel_env.action_space(a) for a in self.agents}
         self._last_obs = {}
@@ -191,6 +178,86 @@ class PettingZooEnv:
                     for a in live)
         done = ended or not self.parallel_env.agents
         return dict(self._last_obs), rew, done, bool(done and trunc and not term)
+
+
+    def vectorize(self, num_envs: int = 1) -> HostVectorEnv:
+        """This env behind the learners' batched interface (one env: ``num_envs`` must be 1)."""
+        if num_envs != 1:
+            raise ValueError(f"a PettingZoo env is one host env: `num_envs` must be 1, got "
+                             f"{num_envs}")
+        return HostVectorEnv(self)
+
+
+def _seed(key_data) -> int:
+    return int(np.asarray(key_data, np.uint64).sum() % (2**31 - 1))
+
+
+class HostVectorEnv:
+    """A :class:`PettingZooEnv` as a batch of one env behind the learners' interface.
+
+    Same methods and outputs as :class:`~infomarl.envs.spec.VectorEnv` (``reset(key)``,
+    ``step(key, env_state, actions)``); each call runs the ``ParallelEnv`` on the host through
+    ``jax.experimental.io_callback``, so the learner's code, jitted, drives it like any env.
+    The env state is a step counter threaded through the calls: the data dependence keeps the
+    host calls in order. Not vmap-able over seeds (one mutable env); ``max_envs = 1``.
+    """
+
+    max_envs = 1
+    host = True
+    num_envs = 1
+    reports_wins = False
+
+    def __init__(self, env: PettingZooEnv):
+        self.env = env
+        self.spec: EnvSpec = env_spec(env)
+
+    def _shapes(self):
+        spec = self.spec
+        n, o = spec.num_agents, spec.obs_dim
+        f32 = jax.ShapeDtypeStruct
+        return f32((1, n, o), np.float32)
+
+    def _pack(self, obs):
+        return np.asarray(np.stack([np.ravel(obs[a]) for a in self.spec.agents])[None],
+                          np.float32)
+
+    def _views(self, obs):
+        n = self.spec.action_dim if self.spec.discrete else 1
+        return obs, obs.reshape(1, -1), jax.numpy.ones((1, self.spec.num_agents, n), bool)
+
+    def reset(self, key):
+        from jax.experimental import io_callback
+
+        def host(key_data):
+            return self._pack(self.env.reset(seed=_seed(key_data)))
+
+        obs = io_callback(host, self._shapes(), jax.random.key_data(key))
+        return (jax.numpy.zeros((1,), np.int32), *self._views(obs))
+
+    def step(self, key, env_state, actions):
+        from jax.experimental import io_callback
+
+        spec = self.spec
+        sd = jax.ShapeDtypeStruct
+
+        def host(key_data, count, acts):
+            acts = np.asarray(acts)[0]
+            obs, rewards, done, truncated = self.env.step(
+                {a: acts[i] for i, a in enumerate(spec.agents)})
+            nxt = self._pack(obs)
+            reward = np.float32(np.mean([rewards[a] for a in spec.agents]))
+            after = self._pack(self.env.reset(seed=_seed(key_data))) if done else nxt
+            return (after, nxt, np.asarray([reward], np.float32), np.asarray([done]),
+                    np.asarray([truncated]), np.asarray(count + 1, np.int32))
+
+        shapes = (self._shapes(), self._shapes(), sd((1,), np.float32), sd((1,), np.bool_),
+                  sd((1,), np.bool_), sd((1,), np.int32))
+        after, nxt, reward, done, truncated, count = io_callback(
+            host, shapes, jax.random.key_data(key), env_state, actions)
+        o, s, m = self._views(after)
+        no, ns, nm = self._views(nxt)
+        return VectorStep(o, s, m, no, ns, nm, reward, done, truncated,
+                          jax.numpy.zeros((1,), bool), count)
 
 
 def from_pettingzoo(parallel_env) -> PettingZooEnv:

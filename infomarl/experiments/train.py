@@ -1,4 +1,14 @@
-"""Scripted VM3-AC / MASAC runs behind ``infomarl train`` and ``infomarl evaluate``."""
+"""Scripted VM3-AC / MASAC runs behind ``infomarl train`` and ``infomarl evaluate``.
+
+Two layers:
+
+- :func:`train_env` trains a given env *instance* with a given config over several seeds and
+  writes checkpoints, ``learning_curve.png`` and ``train.json``; :func:`evaluate_env` loads a
+  run's policy checkpoint (:func:`load_policy`) and evaluates it on a given env instance and
+  writes ``evaluation.json``. Any env the learner accepts works (e.g. a ``HybridPlumeSearch``).
+- :func:`run_train` / :func:`run_evaluate` build the env from its command-line name
+  (:func:`make_env`) and the config from the env family's preset (:func:`learner_config`).
+"""
 
 from __future__ import annotations
 
@@ -14,14 +24,41 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from infomarl import __version__
+from infomarl.checkpoint import CheckpointError, load_checkpoint, read_header, save_checkpoint
 from infomarl.envs.matrix_game import GAMES, MatrixGame
-from infomarl.envs.pettingzoo import PettingZooEnv, from_pettingzoo
+from infomarl.envs.pettingzoo import from_pettingzoo
+from infomarl.envs.spec import EnvSpec, env_spec
 from infomarl.policies import vm3ac
 
-__all__ = ["ALGORITHMS", "TrainRunConfig", "make_env", "learner_config", "run_train",
-           "run_evaluate", "checkpoint_paths"]
+__all__ = ["ALGORITHMS", "TrainRunConfig", "make_env", "env_family", "learner_config",
+           "train_env", "run_train", "load_policy", "evaluate_env", "run_evaluate",
+           "checkpoint_paths", "SMAX_MAPS"]
 
 ALGORITHMS = ("vm3ac", "masac")
+SMAX_MAPS = ("3m", "2s3z", "3s5z", "8m", "5m_vs_6m", "3s_vs_5z", "6h_vs_8z", "10m_vs_11m",
+             "25m", "27m_vs_30m", "3s5z_vs_3s6z")
+
+
+def _jaxmarl():
+    try:
+        import jaxmarl
+    except ImportError as err:
+        raise ValueError('`jaxmarl:` and `smax:` envs need the jaxmarl package: pip install '
+                         '"infomarl[rl]"') from err
+    return jaxmarl
+
+
+def _smax(name: str, map_name: str, kwargs: dict):
+    jaxmarl = _jaxmarl()
+    from jaxmarl.environments.smax import map_name_to_scenario
+
+    if not isinstance(map_name, str):
+        raise ValueError(f"a SMAX `scenario` must be a map name, got {map_name!r}")
+    try:
+        scenario = map_name_to_scenario(map_name)
+    except KeyError:
+        raise ValueError(f"unknown SMAX map {map_name!r}; maps: {SMAX_MAPS}") from None
+    return jaxmarl.make(name, **{**kwargs, "scenario": scenario})
 
 
 def make_env(name: str, kwargs: dict | None = None):
@@ -29,13 +66,16 @@ def make_env(name: str, kwargs: dict | None = None):
 
     Args:
         name: ``matrix:climbing|penalty|same``, ``plume`` (``PlumeSearch`` on the demo
-            scenario), ``jaxmarl:NAME`` (``jaxmarl.make(NAME, **kwargs)``) or
-            ``pettingzoo:MODULE`` (``MODULE.parallel_env(**kwargs)`` through
+            scenario), ``smax:MAP`` (JaxMARL's SMAX against its heuristic enemy,
+            ``jaxmarl.make("HeuristicEnemySMAX", scenario=map_name_to_scenario(MAP))``, e.g.
+            ``smax:3m``, ``smax:2s3z``), ``jaxmarl:NAME`` (``jaxmarl.make(NAME, **kwargs)``; a
+            string ``scenario`` of a SMAX env is a map name) or ``pettingzoo:MODULE``
+            (``MODULE.parallel_env(**kwargs)`` through
             :func:`~infomarl.envs.pettingzoo.from_pettingzoo`).
         kwargs: constructor keyword arguments.
 
     Raises:
-        ValueError: an unknown name, or a module that cannot be imported.
+        ValueError: an unknown name or SMAX map, or a module that cannot be imported.
     """
     kwargs = dict(kwargs or {})
     if not isinstance(name, str):
@@ -50,12 +90,12 @@ def make_env(name: str, kwargs: dict | None = None):
         from infomarl.experiments.demo import default_scenario
 
         return PlumeSearch(default_scenario(), **kwargs)
+    if kind == "smax" and arg:
+        return _smax("HeuristicEnemySMAX", arg, kwargs)
     if kind == "jaxmarl" and arg:
-        try:
-            import jaxmarl
-        except ImportError as err:
-            raise ValueError("`jaxmarl:` envs need the jaxmarl package (pip install "
-                             "'infomarl[jaxmarl]')") from err
+        if "SMAX" in arg and isinstance(kwargs.get("scenario"), str):
+            return _smax(arg, kwargs.pop("scenario"), kwargs)
+        jaxmarl = _jaxmarl()
         try:
             return jaxmarl.make(arg, **kwargs)
         except ValueError as err:
@@ -68,25 +108,54 @@ def make_env(name: str, kwargs: dict | None = None):
         if not callable(getattr(module, "parallel_env", None)):
             raise ValueError(f"module {arg!r} has no parallel_env()")
         return from_pettingzoo(module.parallel_env(**kwargs))
-    raise ValueError(f"unknown env {name!r}; use matrix:{'|'.join(GAMES)}, plume, "
+    raise ValueError(f"unknown env {name!r}; use matrix:{'|'.join(GAMES)}, plume, smax:MAP, "
                      f"jaxmarl:NAME or pettingzoo:MODULE")
+
+
+def env_family(env_name: str) -> str | None:
+    """The preset family of an env name: ``"matrix"``, ``"mpe"``, ``"smax"`` or ``None``."""
+    kind, _, arg = env_name.partition(":")
+    if kind == "matrix":
+        return "matrix"
+    if kind == "smax" or (kind == "jaxmarl" and "SMAX" in arg):
+        return "smax"
+    if (kind == "jaxmarl" and arg.startswith("MPE")) or (kind == "pettingzoo"
+                                                         and "mpe" in arg):
+        return "mpe"
+    return None
 
 
 def learner_config(algorithm: str, env_name: str, env, total_steps: int,
                    overrides: dict | None = None) -> vm3ac.VM3ACConfig:
-    """The learner's config for a CLI run: library defaults, per-env adjustments, overrides.
+    """The learner's config for a run: the env family's preset (library defaults for other
+    envs), then ``total_steps``, then ``overrides``.
 
-    PettingZoo envs run one host env (``num_envs = 1``); JaxMARL's MPE episodes end by a time
-    limit only (``bootstrap = "truncation"``).
+    A host env (PettingZoo) runs ``num_envs = 1``; the replay buffer is never longer than the
+    run; ``learning_starts`` is capped at a tenth of the run.
+
+    Raises:
+        ValueError: unknown algorithm or a bad learner option.
     """
     if algorithm not in ALGORITHMS:
         raise ValueError(f"unknown algorithm {algorithm!r}; choose from {ALGORITHMS}")
-    base = {"total_steps": int(total_steps)}
-    if isinstance(env, PettingZooEnv):
+    family = env_family(env_name)
+    base = dict(vm3ac.PRESETS[family]) if family else {}
+    if family:
+        from infomarl.policies.vm3ac.config import VM3AC_EXTRAS
+
+        if algorithm == "vm3ac":
+            base.update(VM3AC_EXTRAS[family])
+    base["total_steps"] = int(total_steps)
+    if callable(getattr(env, "vectorize", None)):
         base["num_envs"] = 1
-    if env_name.startswith("jaxmarl:MPE"):
-        base["bootstrap"] = "truncation"
+    default = vm3ac.VM3ACConfig()
+    buffer = min(base.get("buffer_size", default.buffer_size), int(total_steps))
+    base["buffer_size"] = max(buffer, base.get("batch_size", default.batch_size))
+    base["learning_starts"] = min(base.get("learning_starts", default.learning_starts),
+                                  int(total_steps) // 10)
     base.update(overrides or {})
+    if "hidden" in base:
+        base["hidden"] = tuple(base["hidden"])
     try:
         return vm3ac.masac_config(**base) if algorithm == "masac" else vm3ac.VM3ACConfig(**base)
     except TypeError as err:
@@ -142,99 +211,113 @@ def _jsonable(x):
     return None if not math.isfinite(x) else x
 
 
-def _header(run: TrainRunConfig, config, spec, chunks_done, history) -> dict:
-    return {"algorithm": run.algorithm, "env": run.env, "env_kwargs": run.env_kwargs,
-            "seeds": run.seeds, "seed": run.seed, "config": config.to_dict(),
-            "spec": spec.to_dict(), "chunks_done": chunks_done,
-            "env_steps": chunks_done * config.steps_per_chunk_total, "history": history,
-            "infomarl": __version__}
+def _positive_int(name, v):
+    if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+        raise ValueError(f"`{name}` must be a positive integer, got {v!r}")
 
 
-def _resumable(config_dict: dict) -> dict:
-    d = dict(config_dict)
-    d.pop("total_steps", None)
-    return d
+def train_env(env, config: vm3ac.VM3ACConfig, *, out, seeds: int = 1, seed: int = 0,
+              algorithm: str | None = None, env_name: str | None = None,
+              env_kwargs: dict | None = None, resume: bool = False,
+              checkpoint_every: int = 10, progress: bool = True) -> dict:
+    """Train ``seeds`` seeds of ``config`` on the env instance ``env``.
 
+    Writes under ``out``: ``checkpoint.{eqx,json}`` (the whole vmapped training state, for
+    ``resume``; JAX envs only) every ``checkpoint_every`` chunks and at the end,
+    ``policy.{eqx,json}`` (the parameters of every seed, with the chosen ``z*``) alongside,
+    ``learning_curve.png`` and ``train.json``. Checkpoints are written atomically.
 
-def _write_checkpoints(out: Path, run, config, spec, state, chunks_done, history):
-    ckpt, pol = checkpoint_paths(out)
-    header = _header(run, config, spec, chunks_done, history)
-    if state.env_state is not None:  # JAX env: the whole state, for --resume
-        vm3ac.save_checkpoint(ckpt, state, header)
-    vm3ac.save_checkpoint(pol, state.params, header)
-
-
-def run_train(run: TrainRunConfig) -> dict:
-    """Train ``run.seeds`` seeds; write checkpoints, ``learning_curve.png`` and
-    ``train.json`` under ``run.out``.
+    Args:
+        env: any env the learner trains on (a JAX env with the JaxMARL API, or a host
+            ``PettingZooEnv``).
+        config: the learner's config.
+        out: output folder.
+        seeds: independent runs, vmapped (host envs: one after another).
+        seed: base PRNG seed (seed ``s`` uses ``split(key(seed), seeds)[s]``).
+        algorithm: name in the outputs (default ``config.algorithm``).
+        env_name, env_kwargs: how ``env`` was made, recorded in the headers (a resumed run
+            must match them).
+        resume: continue from ``out``'s checkpoint (same env, seeds, seed and config; only
+            ``total_steps`` may grow).
+        checkpoint_every: chunks between checkpoints.
+        progress: a progress bar.
 
     Returns:
-        the summary written to ``train.json``: final mean per-agent return per seed (mean of
-        the last chunk with a finished episode), steps, timings, paths.
+        the summary written to ``train.json``: ``final_mean_return_per_seed`` (mean of the
+        last chunk with a finished episode), ``final_win_rate_per_seed`` (SMAX), steps,
+        timings, paths, ``history`` (every chunk's metrics, lists over seeds).
+
+    Raises:
+        ValueError: bad arguments; CheckpointError: a checkpoint that does not match.
     """
     from infomarl.plotting import plot_learning_curves
 
-    if isinstance(run.seeds, bool) or not isinstance(run.seeds, int) or run.seeds <= 0:
-        raise ValueError(f"`seeds` must be a positive integer, got {run.seeds!r}")
-    if isinstance(run.steps, bool) or not isinstance(run.steps, int) or run.steps <= 0:
-        raise ValueError(f"`steps` must be a positive integer, got {run.steps!r}")
-    if run.checkpoint_every <= 0:
-        raise ValueError(f"`checkpoint_every` must be positive, got {run.checkpoint_every!r}")
-    out = _check_out(run.out)
-    env = make_env(run.env, run.env_kwargs)
-    config = learner_config(run.algorithm, run.env, env, run.steps, run.learner)
+    _positive_int("seeds", seeds)
+    _positive_int("checkpoint_every", checkpoint_every)
+    algorithm = algorithm or config.algorithm
+    env_name = env_name or type(env).__name__
+    env_kwargs = dict(env_kwargs or {})
+    out = _check_out(out)
     trainer = vm3ac.make_trainer(config, env)
-    keys = jax.random.split(jax.random.key(run.seed), run.seeds)
+    spec = trainer.spec
+    keys = jax.random.split(jax.random.key(seed), seeds)
+    ident = {"algorithm": algorithm, "env": env_name, "env_kwargs": env_kwargs,
+             "seeds": seeds, "seed": seed, "spec": spec.to_dict()}
+    ckpt, pol = checkpoint_paths(out)
+    per_chunk = config.steps_per_chunk_total
+
+    def header(chunks_done, history):
+        return {**ident, "config": config.to_dict(), "chunks_done": chunks_done,
+                "env_steps": chunks_done * per_chunk, "history": history,
+                "infomarl": __version__}
+
     history: list[dict] = []
     start_chunk = 0
     start = time.perf_counter()
-
     if trainer.host:
-        if run.resume:
+        if resume:
             raise ValueError("--resume needs a JAX env: a PettingZoo env's state cannot be "
                              "restored")
-        states, per_seed = [], []
-        for k in keys:
-            state = trainer.init(k)
-            rows = []
-            for _ in tqdm(range(trainer.num_chunks), disable=not run.progress,
-                          desc=f"{run.algorithm} seed {len(states)}"):
-                state, m = trainer.chunk(state)
-                rows.append({n: float(v) for n, v in m.items()})
-            states.append(state)
-            per_seed.append(rows)
-        history = [{n: [_jsonable(per_seed[s][c][n]) for s in range(run.seeds)]
-                    for n in per_seed[0][c]} for c in range(trainer.num_chunks)]
-        state = jax.tree.map(lambda *xs: np.stack(xs), *[s.params for s in states])
-        _write_checkpoints(out, run, config, trainer.spec,
-                           states[0]._replace(params=state), trainer.num_chunks, history)
+        init, chunk, finalize = (jax.jit(f) for f in (trainer.init, trainer.chunk,
+                                                      trainer.finalize))
+        rows, params = [], []
+        for s, k in enumerate(keys):
+            state = init(k)
+            seed_rows = []
+            for _ in tqdm(range(trainer.num_chunks), disable=not progress,
+                          desc=f"{algorithm} seed {s}"):
+                state, m = chunk(state)
+                seed_rows.append(jax.device_get(m))
+            params.append(finalize(state).params)
+            rows.append(seed_rows)
+        history = [{n: [_jsonable(rows[s][c][n]) for s in range(seeds)] for n in rows[0][c]}
+                   for c in range(trainer.num_chunks)]
+        stacked = jax.tree.map(lambda *xs: np.stack(xs), *params)
+        save_checkpoint(pol, stacked, header(trainer.num_chunks, history))
     else:
-        if run.resume:  # check the header before compiling anything
-            ckpt, _ = checkpoint_paths(out)
-            header = vm3ac.read_header(ckpt)
-            expect = {"algorithm": run.algorithm, "env": run.env, "env_kwargs": run.env_kwargs,
-                      "seeds": run.seeds, "seed": run.seed, "spec": trainer.spec.to_dict()}
-            for k, v in expect.items():
-                if header.get(k) != v:
-                    raise vm3ac.CheckpointError(
-                        f"checkpoint mismatch: {k!r} is {header.get(k)!r} in the checkpoint "
-                        f"but {v!r} here")
-            if _resumable(header.get("config", {})) != _resumable(config.to_dict()):
-                raise vm3ac.CheckpointError("checkpoint mismatch: the learner config differs "
-                                            "(only total_steps may change on --resume)")
-            if int(header.get("chunks_done", 0)) > trainer.num_chunks:
-                raise ValueError(f"the checkpoint has {header['chunks_done']} chunks, more "
-                                 f"than the {trainer.num_chunks} of --steps {run.steps}")
         init = jax.jit(jax.vmap(trainer.init))
         chunk = jax.jit(jax.vmap(trainer.chunk))
-        if run.resume:
-            state, header = vm3ac.load_checkpoint(ckpt, jax.eval_shape(init, keys))
-            start_chunk, history = int(header["chunks_done"]), list(header["history"])
+        finalize = jax.jit(jax.vmap(trainer.finalize))
+        if resume:  # check the header before compiling anything
+            head = read_header(ckpt)
+            for k, v in ident.items():
+                if head.get(k) != v:
+                    raise CheckpointError(f"checkpoint mismatch: {k!r} is {head.get(k)!r} in "
+                                          f"the checkpoint but {v!r} here")
+            mine = {k: v for k, v in config.to_dict().items() if k != "total_steps"}
+            theirs = {k: v for k, v in head.get("config", {}).items() if k != "total_steps"}
+            if mine != theirs:
+                raise CheckpointError("checkpoint mismatch: the learner config differs (only "
+                                      "total_steps may change on --resume)")
+            if int(head.get("chunks_done", 0)) > trainer.num_chunks:
+                raise ValueError(f"the checkpoint has {head['chunks_done']} chunks, more than "
+                                 f"the {trainer.num_chunks} of this run")
+            state, head = load_checkpoint(ckpt, jax.eval_shape(init, keys))
+            start_chunk, history = int(head["chunks_done"]), list(head["history"])
         else:
             state = init(keys)
-        bar = tqdm(total=trainer.num_chunks * config.steps_per_chunk_total,
-                   initial=start_chunk * config.steps_per_chunk_total, disable=not run.progress,
-                   desc=run.algorithm, unit="step")
+        bar = tqdm(total=trainer.num_chunks * per_chunk, initial=start_chunk * per_chunk,
+                   disable=not progress, desc=algorithm, unit="step")
         for c in range(start_chunk, trainer.num_chunks):
             t0 = time.perf_counter()
             state, m = chunk(state)
@@ -242,32 +325,60 @@ def run_train(run: TrainRunConfig) -> dict:
             dt = time.perf_counter() - t0
             history.append({n: [_jsonable(v) for v in np.asarray(m[n]).tolist()] for n in m})
             rets = np.asarray(m["mean_return"], float)
-            bar.update(config.steps_per_chunk_total)
-            bar.set_postfix({"steps/s": f"{config.steps_per_chunk_total * run.seeds / dt:.0f}",
+            bar.update(per_chunk)
+            bar.set_postfix({"steps/s": f"{per_chunk * seeds / dt:.0f}",
                              "return": (f"{np.nanmean(rets):.3g}" if np.isfinite(rets).any()
                                         else "-")})
-            if (c + 1) % run.checkpoint_every == 0 or c + 1 == trainer.num_chunks:
-                _write_checkpoints(out, run, config, trainer.spec, state, c + 1, history)
+            if (c + 1) % checkpoint_every == 0 or c + 1 == trainer.num_chunks:
+                save_checkpoint(ckpt, state, header(c + 1, history))
+                save_checkpoint(pol, finalize(state).params, header(c + 1, history))
         bar.close()
     seconds = time.perf_counter() - start
 
     steps = np.asarray([h["env_steps"][0] for h in history], float)
-    returns = np.asarray([[np.nan if v is None else v for v in h["mean_return"]]
-                          for h in history], float).T  # [S, T]
-    figure = plot_learning_curves(out / "learning_curve.png", {run.algorithm: (steps, returns)},
-                                  title=f"{run.algorithm} on {run.env}")
-    final = []
-    for r in returns:
-        ok = np.isfinite(r)
-        final.append(float(r[ok][-1]) if ok.any() else None)
-    summary = {"algorithm": run.algorithm, "env": run.env, "env_kwargs": run.env_kwargs,
-               "seeds": run.seeds, "env_steps_per_seed": int(steps[-1]) if len(steps) else 0,
-               "final_mean_return_per_seed": final, "seconds": seconds,
+
+    def series(name):
+        return np.asarray([[np.nan if v is None else v for v in h[name]] for h in history],
+                          float).T  # [S, T]
+
+    def last_finite(rows):
+        out_ = []
+        for r in rows:
+            ok = np.isfinite(r)
+            out_.append(float(r[ok][-1]) if ok.any() else None)
+        return out_
+
+    returns = series("mean_return")
+    curves = {algorithm: (steps, returns)}
+    summary = {"algorithm": algorithm, "env": env_name, "env_kwargs": env_kwargs,
+               "seeds": seeds, "env_steps_per_seed": int(steps[-1]) if len(steps) else 0,
+               "final_mean_return_per_seed": last_finite(returns), "seconds": seconds,
                "resumed_from_chunk": start_chunk, "config": config.to_dict(),
-               "figure": str(figure), "checkpoint": str(checkpoint_paths(out)[1]) + ".json",
-               "history": history}
+               "checkpoint": str(pol) + ".json", "history": history}
+    if history and "win_rate" in history[0]:
+        wins = series("win_rate")
+        summary["final_win_rate_per_seed"] = last_finite(wins)
+        curves = {f"{algorithm} return": (steps, returns)}
+    figure = plot_learning_curves(out / "learning_curve.png", curves,
+                                  title=f"{algorithm} on {env_name}")
+    summary["figure"] = str(figure)
     (out / "train.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def run_train(run: TrainRunConfig) -> dict:
+    """Train ``run.seeds`` seeds on the env named ``run.env`` with its family's preset
+    (:func:`learner_config`); see :func:`train_env` for what is written and returned."""
+    _positive_int("seeds", run.seeds)
+    _positive_int("steps", run.steps)
+    _positive_int("checkpoint_every", run.checkpoint_every)
+    _check_out(run.out)
+    env = make_env(run.env, run.env_kwargs)
+    config = learner_config(run.algorithm, run.env, env, run.steps, run.learner)
+    return train_env(env, config, out=run.out, seeds=run.seeds, seed=run.seed,
+                     algorithm=run.algorithm, env_name=run.env, env_kwargs=run.env_kwargs,
+                     resume=run.resume, checkpoint_every=run.checkpoint_every,
+                     progress=run.progress)
 
 
 def _resolve_policy_checkpoint(path) -> Path:
@@ -279,64 +390,108 @@ def _resolve_policy_checkpoint(path) -> Path:
     return p
 
 
-def run_evaluate(checkpoint, env_name: str, *, episodes: int = 100, out="results",
-                 env_kwargs: dict | None = None, mode: str = "zero", seed: int = 0) -> dict:
-    """Evaluate a trained policy (every seed of the checkpoint) on ``env_name``.
+def load_policy(checkpoint):
+    """Load a run's policies.
 
     Args:
         checkpoint: a run folder, or its ``policy.json`` / ``policy.eqx``.
-        env_name: env to evaluate on (its spaces must match the training env's).
-        episodes: episodes per seed.
-        out: folder of ``evaluation.json``.
-        env_kwargs: constructor arguments of the env.
-        mode: ``"zero"`` (``z = 0``), ``"shared"`` (shared-seed latent) or ``"sample"``.
-        seed: PRNG seed of the evaluation.
 
     Returns:
-        the summary written to ``evaluation.json``: mean per-agent return over all episodes
-        with a 95 % interval (normal approximation, ``1.96`` standard errors), the per-seed
-        means, episodes, env.
+        ``(policy, config, header)``: the :class:`~infomarl.policies.vm3ac.Policy` of every
+        seed stacked on a leading axis (``jax.tree.map(lambda x: x[s], policy)`` is seed
+        ``s``), the :class:`~infomarl.policies.vm3ac.VM3ACConfig`, and the JSON header
+        (``header["spec"]`` describes the training env, ``header["seeds"]`` the seeds).
 
     Raises:
-        CheckpointError: missing, corrupted or mismatched checkpoint.
+        CheckpointError: missing, corrupted or incomplete checkpoint.
     """
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes <= 0:
-        raise ValueError(f"`episodes` must be a positive integer, got {episodes!r}")
     prefix = _resolve_policy_checkpoint(checkpoint)
-    header = vm3ac.read_header(prefix)
+    header = read_header(prefix)
     try:
         config = vm3ac.VM3ACConfig.from_dict(header["config"])
-        spec_d = dict(header["spec"])
-        spec_d["agents"] = tuple(spec_d["agents"])
-        train_spec = vm3ac.EnvSpec(**spec_d)
+        spec = EnvSpec.from_dict(header["spec"])
         seeds = int(header["seeds"])
     except (KeyError, TypeError, ValueError) as err:
-        raise vm3ac.CheckpointError(f"checkpoint header {str(prefix)!r}.json is incomplete: "
-                                    f"{err}") from err
-    env = make_env(env_name, env_kwargs)
-    spec = vm3ac.env_spec(env)
+        raise CheckpointError(f"checkpoint header {str(prefix)!r}.json is incomplete: "
+                              f"{err}") from err
+    like = jax.eval_shape(lambda key: jax.vmap(
+        lambda k: vm3ac.init_params(k, config, spec))(jax.random.split(key, seeds)),
+        jax.random.key(0))
+    params, header = load_checkpoint(prefix, like)
+    return params.policy, config, header
+
+
+def evaluate_env(checkpoint, env, *, episodes: int = 100, mode: str = "zero", seed: int = 0,
+                 out=None, env_name: str | None = None, env_kwargs: dict | None = None) -> dict:
+    """Evaluate every seed's policy of ``checkpoint`` on the env instance ``env``.
+
+    Args:
+        checkpoint: a run folder, or its ``policy.json``.
+        env: an env with the training env's spaces.
+        episodes: episodes per seed.
+        mode: ``"zero"`` (``z = 0``), ``"best"`` (the critic-chosen ``z*``), ``"shared"``
+            (shared-seed latent) or ``"sample"`` (the training behaviour).
+        seed: PRNG seed of the evaluation.
+        out: folder of ``evaluation.json`` (``None``: nothing written).
+        env_name, env_kwargs: recorded in the summary.
+
+    Returns:
+        the summary: mean per-agent return over all episodes with a 95 % interval (normal
+        approximation, ``1.96`` standard errors), per-seed means, and for SMAX the win rate
+        (with a 95 % Wilson interval) and per-seed win rates.
+
+    Raises:
+        CheckpointError: missing, corrupted or mismatched checkpoint (spaces that differ).
+    """
+    _positive_int("episodes", episodes)
+    policy, config, header = load_policy(checkpoint)
+    train_spec = EnvSpec.from_dict(header["spec"])
+    spec = env_spec(env)
     for name in ("num_agents", "obs_dim", "discrete", "action_dim", "low", "high"):
         a, b = getattr(train_spec, name), getattr(spec, name)
         if a != b:
-            raise vm3ac.CheckpointError(f"checkpoint mismatch: the policy was trained with "
-                                        f"{name} = {a!r}, env {env_name!r} has {b!r}")
-    like = jax.eval_shape(lambda key: jax.vmap(
-        lambda k: vm3ac.init_params(k, config, train_spec))(jax.random.split(key, seeds)),
-        jax.random.key(0))
-    params, _ = vm3ac.load_checkpoint(prefix, like)
-    returns = []
+            raise CheckpointError(f"checkpoint mismatch: the policy was trained with "
+                                  f"{name} = {a!r}, env {env_name or type(env).__name__!r} "
+                                  f"has {b!r}")
+    seeds = int(header["seeds"])
+    returns, wins = [], []
     for s, k in enumerate(jax.random.split(jax.random.key(seed), seeds)):
-        policy = jax.tree.map(lambda x, s=s: x[s], params.policy)
-        returns.append(np.asarray(vm3ac.evaluate(k, policy, env, episodes, mode=mode)))
+        one = jax.tree.map(lambda x, s=s: x[s], policy)
+        one = vm3ac.Policy(one.actors, one.best_z, one.has_best, spec.agents, one.discrete,
+                           one.latent, one.z_size, one.low, one.high)
+        res = vm3ac.evaluate_episodes(k, one, env, episodes, mode=mode)
+        returns.append(np.asarray(res.returns))
+        wins.append(np.asarray(res.won))
     allr = np.concatenate(returns)
     mean = float(allr.mean())
     half = float(1.96 * allr.std(ddof=1) / math.sqrt(allr.size)) if allr.size > 1 else math.nan
-    summary = {"env": env_name, "env_kwargs": dict(env_kwargs or {}),
-               "checkpoint": str(prefix) + ".json", "algorithm": header.get("algorithm"),
-               "trained_on": header.get("env"), "mode": mode, "seeds": seeds,
-               "episodes": int(allr.size), "episodes_per_seed": episodes,
-               "mean_return": mean, "ci95": [_jsonable(mean - half), _jsonable(mean + half)],
+    summary = {"env": env_name or type(env).__name__, "env_kwargs": dict(env_kwargs or {}),
+               "checkpoint": str(_resolve_policy_checkpoint(checkpoint)) + ".json",
+               "algorithm": header.get("algorithm"), "trained_on": header.get("env"),
+               "mode": mode, "seeds": seeds, "episodes": int(allr.size),
+               "episodes_per_seed": episodes, "mean_return": mean,
+               "ci95": [_jsonable(mean - half), _jsonable(mean + half)],
                "per_seed_mean_return": [float(r.mean()) for r in returns]}
-    out = _check_out(out)
-    (out / "evaluation.json").write_text(json.dumps(summary, indent=1))
+    if "win_rate" in (header.get("history") or [{}])[-1] or hasattr(env, "num_allies"):
+        allw = np.concatenate(wins).astype(float)
+        p, n_ = float(allw.mean()), allw.size
+        z = 1.96
+        centre = (p + z * z / (2 * n_)) / (1 + z * z / n_)
+        spread = z * math.sqrt(p * (1 - p) / n_ + z * z / (4 * n_ * n_)) / (1 + z * z / n_)
+        summary.update({"win_rate": p, "win_rate_ci95": [centre - spread, centre + spread],
+                        "per_seed_win_rate": [float(w.mean()) for w in wins]})
+    if out is not None:
+        (_check_out(out) / "evaluation.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def run_evaluate(checkpoint, env_name: str, *, episodes: int = 100, out="results",
+                 env_kwargs: dict | None = None, mode: str = "zero", seed: int = 0) -> dict:
+    """Evaluate a trained policy (every seed of the checkpoint) on the env named
+    ``env_name``; see :func:`evaluate_env`. Writes ``out/evaluation.json``."""
+    _positive_int("episodes", episodes)
+    _resolve = _resolve_policy_checkpoint(checkpoint)
+    read_header(_resolve)  # a clear error before the env is built
+    env = make_env(env_name, env_kwargs)
+    return evaluate_env(checkpoint, env, episodes=episodes, mode=mode, seed=seed, out=out,
+                        env_name=env_name, env_kwargs=env_kwargs)

@@ -1,6 +1,9 @@
-"""PettingZoo adapters: from_pettingzoo on our own envs (round trip) and on mpe2."""
+"""PettingZoo adapters: from_pettingzoo on our own envs (round trip) and on mpe2, and the host
+env behind the learners' batched interface (jitted, through a host callback)."""
 
 import gymnasium
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -37,10 +40,33 @@ def test_mpe2_spaces_and_steps():
     assert dones == [(False, False), (False, False), (True, True)]
 
 
+def test_host_env_steps_under_jit_like_a_vector_env():
+    """vectorize(1) of a PettingZooEnv: reset and step run inside jit (one env); the step's
+    true next observation, the reset after the episode's end, done and truncated come back."""
+    from infomarl.envs.spec import vectorize
+
+    env = from_pettingzoo(to_pettingzoo(MatrixGame("climbing")))
+    vec = vectorize(env, 1)
+    assert vec.host and vec.max_envs == 1
+    with pytest.raises(ValueError, match="num_envs"):
+        vectorize(env, 2)
+
+    @jax.jit
+    def two_steps(key):
+        env_state, obs, state_vec, mask = vec.reset(key)
+        first = vec.step(key, env_state, jnp.array([[0, 0]]))
+        second = vec.step(key, first.env_state, jnp.array([[1, 2]]))
+        return obs, first, second
+
+    obs, first, second = two_steps(jax.random.key(0))
+    assert obs.shape == (1, 2, 1) and obs.dtype == jnp.float32
+    assert first.reward.tolist() == [11.0] and second.reward.tolist() == [6.0]
+    assert first.done.tolist() == [True] and first.truncated.tolist() == [True]
+    assert second.env_state.tolist() == [2]  # the host calls ran in order, once each
+
+
 class _NotParallel:
     possible_agents = ["a"]
-
-
 
 
 def test_bad_inputs():

@@ -1,0 +1,266 @@
+"""The learner's configuration (:class:`VM3ACConfig`), MASAC's, and presets per env family."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["VM3ACConfig", "masac_config", "preset", "PRESETS", "MI_BOUNDS", "LATENTS",
+           "BOOTSTRAP_MODES", "ALGORITHMS"]
+
+BOOTSTRAP_MODES = ("auto", "truncation", "termination")
+MI_BOUNDS = ("paper", "marginal")
+LATENTS = ("gaussian", "categorical")
+ALGORITHMS = ("vm3ac", "masac")
+
+
+def _int(name, v, low):
+    if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < low:
+        kind = "a positive" if low == 1 else "a non-negative"
+        raise ValueError(f"`{name}` must be {kind} integer, got {v!r}")
+
+
+def _positive(name, v):
+    if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+        raise ValueError(f"`{name}` must be a finite positive number, got {v!r}")
+
+
+@dataclass(frozen=True)
+class VM3ACConfig:
+    """Hyperparameters of a VM3-AC (or MASAC) run; validated on construction.
+
+    Attributes:
+        total_steps: environment transitions of the run, summed over the ``num_envs`` envs
+            (rounded up to whole chunks).
+        num_envs: environments stepped in parallel (1 for a PettingZoo host env).
+        steps_per_chunk: iterations per jitted chunk (one iteration = one step of every env
+            plus ``updates_per_step`` updates); the progress bar's and checkpoints' grain.
+        updates_per_step: gradient updates per iteration (the update-to-data ratio is
+            ``updates_per_step / num_envs``).
+        actor_every: the actors and q learn on every ``actor_every``-th update (the critic on
+            every one: a critic faster than the actor).
+        buffer_size: replay capacity (transitions; FIFO).
+        batch_size: transitions per gradient update.
+        learning_starts: transitions collected with uniform random actions before learning.
+        gamma: discount.
+        tau: Polyak rate of the target critics (``optax.incremental_update``).
+        actor_lr, critic_lr, q_lr, alpha_lr: Adam learning rates (actors, critics,
+            variational q, log temperature).
+        max_grad_norm: global-norm gradient clipping.
+        alpha: the (initial) entropy temperature, the same for VM3-AC and MASAC.
+        learn_alpha: tune ``alpha`` toward ``target_entropy``.
+        target_entropy: per-agent entropy target (nats); ``None``: ``-d`` for continuous
+            actions of length ``d``, ``0.2 log n`` for ``n`` discrete options (low enough that
+            the temperature does not swamp ``beta_mi``).
+        reward_scale: rewards are multiplied by this before learning (metrics stay in the
+            env's units), so that ``beta_mi x MI`` can be sized against the reward gaps.
+        beta_mi: weight of the MI bound (>= 0; 0 turns it off); the only difference between
+            VM3-AC and MASAC besides the latent.
+        beta_mi_end: ``None`` (a constant ``beta_mi``) or the weight reached at the end of the
+            run, linearly over the updates (e.g. an MI warm-up: ``beta_mi = 1`` annealed to
+            0, after which the critic chooses ``z*`` among the coordinated modes).
+        mi_bound: ``"marginal"`` (default; ``H(a^j | s)`` over the latent mixture plus
+            ``E log q``: a lower bound on the actions' MI) or ``"paper"`` (``H(a^j | s, z)``
+            plus ``E log q``, as published; never positive).
+        latent: ``"gaussian"`` (``z ~ N(0, I_latent_dim)``) or ``"categorical"`` (``z``
+            uniform over ``num_latents`` values, fed one-hot).
+        latent_dim: length of a Gaussian ``z`` (0: no latent, MASAC).
+        num_latents: values of a categorical ``z`` (>= 2).
+        mixture_size: ``K`` extra latent draws of the marginal ``H(a^j | s)`` (Gaussian
+            latents; a categorical latent's marginal is exact over its values).
+        hidden: hidden widths of every network (one width, repeated).
+        bootstrap: how episode ends are read: ``"termination"`` (no bootstrap),
+            ``"truncation"`` (always bootstrap: pure time limits, as in JaxMARL's MPE), or
+            ``"auto"``: bootstrap where the env says the end was a truncation (PettingZoo
+            envs do), else termination.
+    """
+
+    total_steps: int = 10_000
+    num_envs: int = 8
+    steps_per_chunk: int = 100
+    updates_per_step: int = 1
+    actor_every: int = 1
+    buffer_size: int = 100_000
+    batch_size: int = 256
+    learning_starts: int = 1_000
+    gamma: float = 0.99
+    tau: float = 0.005
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    q_lr: float = 3e-4
+    alpha_lr: float = 3e-4
+    max_grad_norm: float = 10.0
+    alpha: float = 0.2
+    learn_alpha: bool = True
+    target_entropy: float | None = None
+    reward_scale: float = 1.0
+    beta_mi: float = 0.1
+    beta_mi_end: float | None = None
+    mi_bound: str = "marginal"
+    latent: str = "gaussian"
+    latent_dim: int = 8
+    num_latents: int = 8
+    mixture_size: int = 8
+    hidden: tuple[int, ...] = (64, 64)
+    bootstrap: str = "auto"
+
+    def __post_init__(self):
+        for name in ("total_steps", "num_envs", "steps_per_chunk", "updates_per_step",
+                     "actor_every", "buffer_size", "batch_size", "mixture_size"):
+            _int(name, getattr(self, name), 1)
+        for name in ("learning_starts", "latent_dim"):
+            _int(name, getattr(self, name), 0)
+        _int("num_latents", self.num_latents, 0)
+        for name in ("actor_lr", "critic_lr", "q_lr", "alpha_lr", "max_grad_norm", "alpha",
+                     "reward_scale"):
+            _positive(name, getattr(self, name))
+        if isinstance(self.beta_mi, bool) or not (isinstance(self.beta_mi, int | float)
+                                                  and math.isfinite(self.beta_mi)
+                                                  and self.beta_mi >= 0):
+            raise ValueError(f"`beta_mi` must be finite and >= 0, got {self.beta_mi!r}")
+        if self.beta_mi_end is not None and (
+                isinstance(self.beta_mi_end, bool)
+                or not isinstance(self.beta_mi_end, int | float)
+                or not math.isfinite(self.beta_mi_end) or self.beta_mi_end < 0):
+            raise ValueError(f"`beta_mi_end` must be None or finite and >= 0, got "
+                             f"{self.beta_mi_end!r}")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"`gamma` must lie in [0, 1], got {self.gamma!r}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"`tau` must lie in (0, 1], got {self.tau!r}")
+        if self.target_entropy is not None and not (
+                isinstance(self.target_entropy, int | float)
+                and math.isfinite(self.target_entropy)):
+            raise ValueError(f"`target_entropy` must be finite or None, got "
+                             f"{self.target_entropy!r}")
+        hidden = tuple(self.hidden)
+        if not hidden or any(isinstance(h, bool) or not isinstance(h, int | np.integer)
+                             or h <= 0 for h in hidden):
+            raise ValueError(f"`hidden` must be a non-empty tuple of positive widths, got "
+                             f"{self.hidden!r}")
+        if len(set(hidden)) != 1:
+            raise ValueError(f"`hidden` widths must be equal, got {self.hidden!r}")
+        object.__setattr__(self, "hidden", tuple(int(h) for h in hidden))
+        if self.bootstrap not in BOOTSTRAP_MODES:
+            raise ValueError(f"unknown `bootstrap` {self.bootstrap!r}; choose from "
+                             f"{BOOTSTRAP_MODES}")
+        if self.mi_bound not in MI_BOUNDS:
+            raise ValueError(f"unknown `mi_bound` {self.mi_bound!r}; choose from {MI_BOUNDS}")
+        if self.latent not in LATENTS:
+            raise ValueError(f"unknown `latent` {self.latent!r}; choose from {LATENTS}")
+        if self.latent == "categorical" and self.num_latents < 2:
+            raise ValueError(f"a categorical latent needs `num_latents` >= 2, got "
+                             f"{self.num_latents!r}")
+        if self.batch_size > self.buffer_size:
+            raise ValueError(f"`batch_size` ({self.batch_size}) must not exceed `buffer_size` "
+                             f"({self.buffer_size})")
+
+    @property
+    def use_mi(self) -> bool:
+        """Whether the MI bound is on (``beta_mi > 0`` or ``beta_mi_end > 0``)."""
+        return self.beta_mi > 0 or (self.beta_mi_end or 0.0) > 0
+
+    @property
+    def z_size(self) -> int:
+        """Length of the latent input: ``latent_dim`` (Gaussian), ``num_latents`` (one-hot)."""
+        return self.num_latents if self.latent == "categorical" else self.latent_dim
+
+    @property
+    def steps_per_chunk_total(self) -> int:
+        """Transitions per chunk: ``steps_per_chunk * num_envs``."""
+        return self.steps_per_chunk * self.num_envs
+
+    @property
+    def num_chunks(self) -> int:
+        """Chunks of the run: ``ceil(total_steps / (steps_per_chunk * num_envs))``."""
+        return -(-self.total_steps // self.steps_per_chunk_total)
+
+    @property
+    def algorithm(self) -> str:
+        """``"masac"`` without MI and latent, else ``"vm3ac"``."""
+        return "masac" if not self.use_mi and self.z_size == 0 else "vm3ac"
+
+    def to_dict(self) -> dict:
+        """JSON-ready fields."""
+        d = dataclasses.asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> VM3ACConfig:
+        """Inverse of :meth:`to_dict` (unknown keys raise ``ValueError``)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown VM3ACConfig fields {unknown}")
+        d = dict(d)
+        if "hidden" in d:
+            d["hidden"] = tuple(d["hidden"])
+        return cls(**d)
+
+
+def masac_config(**kwargs) -> VM3ACConfig:
+    """The MASAC baseline: a :class:`VM3ACConfig` with ``beta_mi = 0`` and no latent.
+
+    Everything else (temperature, target entropy, critic, replay) is shared with VM3-AC.
+    """
+    for name in ("beta_mi", "latent_dim", "beta_mi_end"):
+        if kwargs.get(name) not in (None, 0):
+            raise ValueError(f"MASAC has `{name}` = 0, got {kwargs[name]!r}")
+    if kwargs.get("latent", "gaussian") != "gaussian":
+        raise ValueError(f"MASAC has no latent, got `latent` = {kwargs['latent']!r}")
+    return VM3ACConfig(**{**kwargs, "beta_mi": 0.0, "beta_mi_end": None, "latent_dim": 0,
+                          "latent": "gaussian"})
+
+
+# Training setups that learn, per env family. Shared by both algorithms; the VM3-AC extras
+# apply to VM3-AC only.
+PRESETS: dict[str, dict] = {
+    # One-step games (gamma = 0): a buffer as long as the run (the uniform warm-up data is
+    # never evicted), ~3 000 updates, the critic 2x faster than the actor, small alpha.
+    "matrix": dict(total_steps=6_400, num_envs=8, steps_per_chunk=100, updates_per_step=4,
+                   actor_every=2, buffer_size=6_400, batch_size=128, learning_starts=400,
+                   gamma=0.0, tau=0.05, actor_lr=1e-3, critic_lr=3e-3, q_lr=3e-3,
+                   alpha_lr=1e-3, alpha=0.1, learn_alpha=False, hidden=(32,),
+                   reward_scale=0.1),
+    # 25-step MPE episodes: gamma 0.95, bootstrap through the time limit, batch 256.
+    "mpe": dict(total_steps=1_000_000, num_envs=16, steps_per_chunk=125, updates_per_step=2,
+                buffer_size=1_000_000, batch_size=256, learning_starts=10_000, gamma=0.95,
+                tau=0.005, actor_lr=3e-4, critic_lr=1e-3, q_lr=1e-3, alpha=0.05,
+                learn_alpha=True, hidden=(64, 64), bootstrap="truncation"),
+    # SMAX: discrete, action masks, episodes end by a win, a loss or the step limit.
+    "smax": dict(total_steps=200_000, num_envs=16, steps_per_chunk=100, updates_per_step=2,
+                 buffer_size=200_000, batch_size=256, learning_starts=5_000, gamma=0.99,
+                 tau=0.005, actor_lr=3e-4, critic_lr=1e-3, q_lr=1e-3, alpha=0.05,
+                 learn_alpha=True, hidden=(64, 64), bootstrap="auto"),
+}
+VM3AC_EXTRAS: dict[str, dict] = {
+    # An MI warm-up: beta 1 -> 0 over the run; the critic then picks z* among the modes.
+    "matrix": dict(beta_mi=1.0, beta_mi_end=0.0, latent="categorical", num_latents=8),
+    "mpe": dict(beta_mi=0.05, latent="gaussian", latent_dim=4, mixture_size=8),
+    "smax": dict(beta_mi=0.05, latent="categorical", num_latents=8),
+}
+
+
+def preset(family: str, algorithm: str = "vm3ac", **overrides) -> VM3ACConfig:
+    """The training setup of an env family.
+
+    Args:
+        family: ``"matrix"`` (one-step games), ``"mpe"`` (JaxMARL / mpe2 particle envs) or
+            ``"smax"`` (JaxMARL's StarCraft micromanagement).
+        algorithm: ``"vm3ac"`` or ``"masac"``.
+        overrides: fields to change (e.g. ``total_steps``).
+
+    Raises:
+        ValueError: unknown family or algorithm, or a bad field value.
+    """
+    if family not in PRESETS:
+        raise ValueError(f"unknown preset family {family!r}; choose from {tuple(PRESETS)}")
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"unknown `algorithm` {algorithm!r}; choose from {ALGORITHMS}")
+    if algorithm == "masac":
+        return masac_config(**{**PRESETS[family], **overrides})
+    return VM3ACConfig(**{**PRESETS[family], **VM3AC_EXTRAS[family], **overrides})

@@ -1,0 +1,273 @@
+r"""The losses of VM3-AC / MASAC and the MI bounds, as pure functions of one batch.
+
+Symbols: ``N`` agents, ``a^j`` agent ``j``'s action, ``s`` the global state, ``z`` the shared
+latent, ``q^j(a^j | a^{-j}, s)`` the one-vs-rest variational distribution of agent ``j``.
+
+**The MI bounds.** For every agent ``j`` and any ``q^j``,
+``I(a^j; a^{-j} | s) = H(a^j | s) - H(a^j | a^{-j}, s) >= H(a^j | s) + E log q^j(a^j | a^{-j}, s)``,
+with equality when ``q^j`` is the exact conditional. The bound of a transition is the sum over
+agents of ``H_j + log q^j(a^j | a^{-j}, s)`` where ``H_j`` is
+
+- ``"marginal"`` (default): the entropy of the marginal policy ``E_z pi^j(. | o^j, z)``,
+  estimated with a mixture over latents that includes the sample's own ``z``
+  (:func:`~infomarl.policies.vm3ac.policy.mixture_latents`): exact for discrete actions, the
+  log-mean-exp of the pre-tanh Gaussians at the sampled ``u^j`` for continuous ones. A valid
+  lower bound on the actions' MI.
+- ``"paper"``: the conditional entropy ``H(pi^j(. | o^j, z))`` of the published objective.
+  Because the actions are independent given ``z`` this equals
+  ``I(a^j; a^{-j} | s) - I(a^j; z | s) - KL`` and is never positive: ascending it alone
+  pushes the policies to ignore ``z``. Kept for the reproduction.
+
+Discrete entropies are exact; continuous ones are single-sample estimates in the pre-tanh
+space (``tanh`` is a bijection, so the MI is the same in either space).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from infomarl.policies.networks import Critic, VariationalQ
+from infomarl.policies.vm3ac.policy import Policy, Sample, gaussian_logpdf, sample_from_noise
+from infomarl.types import Array
+
+__all__ = ["rest_inputs", "log_q", "policy_entropies", "mi_bound_terms", "soft_target",
+           "critic_loss", "actor_loss_discrete", "actor_loss_continuous", "variational_loss",
+           "temperature_loss", "q_values", "mixture_probs", "discrete_action_mi",
+           "discrete_latent_mi", "entropy"]
+
+
+def _xlogx(p: Array) -> Array:
+    """``p log p`` with 0 at ``p = 0`` and finite gradients there."""
+    return p * jnp.log(jnp.clip(p, 1e-30))
+
+
+def entropy(logits: Array) -> Array:
+    """Categorical entropy over the last axis (nats); exact zeros of masked actions."""
+    logp = jax.nn.log_softmax(logits)
+    return -jnp.sum(jnp.exp(logp) * logp, axis=-1)
+
+
+def rest_inputs(enc: Array) -> Array:
+    """``[N, A]`` joint encoding -> ``[N, N * A]``: row ``j`` with agent ``j``'s slot zeroed."""
+    n = enc.shape[0]
+    keep = 1.0 - jnp.eye(n, dtype=enc.dtype)[:, :, None]
+    return (keep * enc[None]).reshape(n, -1)
+
+
+def _q_out(qnets: VariationalQ, state: Array, enc: Array):
+    return jax.vmap(lambda q, r: q(state, r))(qnets, rest_inputs(enc))
+
+
+def log_q(qnets: VariationalQ, state: Array, sample: Sample, discrete: bool) -> Array:
+    """``log q^j(a^j | a^{-j}, s)`` of every agent: ``[N]``.
+
+    Args:
+        qnets: the variational networks, stacked over agents.
+        state: ``[state_dim]``.
+        sample: the joint action (one-hot options or pre-tanh draws ``u`` are predicted).
+        discrete: categorical ``q`` over options, or Gaussian over pre-tanh actions.
+    """
+    out = _q_out(qnets, state, sample.enc)
+    if discrete:
+        return jnp.sum(sample.enc * jax.nn.log_softmax(out), axis=-1)
+    mean, log_std = out
+    return gaussian_logpdf(sample.pre, mean, log_std)
+
+
+def mixture_probs(policy: Policy, obs: Array, zs: Array, mask: Array | None) -> Array:
+    """``pi^j(. | o^j, z_m)`` at every mixture latent: ``[M, N, n]``."""
+    return jax.vmap(lambda z: jax.nn.softmax(policy.dist(obs, z, mask)))(zs)
+
+
+def policy_entropies(policy: Policy, obs: Array, z: Array, zs: Array, log_w: Array,
+                     sample: Sample, bound: str, mask: Array | None = None) -> Array:
+    """``H_j`` of the bound, per agent ``[N]`` (see the module docstring).
+
+    Args:
+        obs: ``[N, obs_dim]``; z: the sample's own latent ``[z_size]``;
+        zs, log_w: mixture latents ``[M, z_size]`` and log weights ``[M]``;
+        sample: the joint action drawn under ``z`` (continuous estimates use its ``u``);
+        bound: ``"paper"`` or ``"marginal"``.
+    """
+    if policy.discrete:
+        if bound == "paper":
+            return entropy(policy.dist(obs, z, mask))
+        p = jnp.einsum("m,mnk->nk", jnp.exp(log_w), mixture_probs(policy, obs, zs, mask))
+        return -jnp.sum(_xlogx(p), axis=-1)
+    if bound == "paper":
+        return -sample.logp_mi
+    mean, log_std = jax.vmap(lambda zz: policy.dist(obs, zz))(zs)  # [M, N, d]
+    lp = gaussian_logpdf(sample.pre[None], mean, log_std)  # [M, N]
+    return -jax.scipy.special.logsumexp(lp + log_w[:, None], axis=0)
+
+
+def mi_bound_terms(entropies: Array, log_qs: Array) -> Array:
+    """Per-agent bound terms ``H_j + log q^j(a^j | a^{-j}, s)``: ``[..., N]`` (nats)."""
+    return entropies + log_qs
+
+
+def q_values(critics: Critic, state: Array, enc: Array) -> Array:
+    """``[2]`` twin values of one ``(s, a)``; ``enc`` is ``[N, A]``."""
+    return jax.vmap(lambda c: c(state, enc))(critics)
+
+
+def soft_target(q_next: Array, logp_next: Array, bound_next: Array, reward: Array,
+                terminated: Array, *, gamma: float, alpha, beta: float) -> Array:
+    """The critic target ``y = r + gamma (1 - d) [min_k Q'_k - alpha sum_j log pi^j +
+    beta B]`` with ``B`` the MI bound of the next transition summed over agents.
+
+    Args:
+        q_next: ``[B, 2]`` target critics at ``(s', a')``.
+        logp_next: ``[B, N]`` ``log pi^j(a'^j | o'^j, z')``.
+        bound_next: ``[B]`` the bound at ``(s', a', z')`` (0 without MI).
+        reward: ``[B]`` team rewards.
+        terminated: ``[B]`` 1.0 where the episode terminated (no bootstrap).
+        gamma, alpha, beta: discount, temperature, MI weight.
+
+    Returns:
+        ``[B]`` targets.
+    """
+    soft_v = jnp.min(q_next, axis=-1) - alpha * jnp.sum(logp_next, axis=-1) + beta * bound_next
+    return reward + gamma * (1.0 - terminated) * soft_v
+
+
+def critic_loss(critics: Critic, state: Array, enc: Array, target: Array) -> Array:
+    """``1/2 mean_{b,k} (Q_k(s_b, a_b) - y_b)^2`` (``target`` treated as a constant).
+
+    Args:
+        critics: twin critics.
+        state: ``[B, state_dim]``.
+        enc: ``[B, N, A]`` encoded joint actions (one-hot, or ``[-1, 1]``).
+        target: ``[B]`` targets ``y``.
+    """
+    q = jax.vmap(lambda s, a: q_values(critics, s, a))(state, enc)
+    return 0.5 * jnp.mean((q - jax.lax.stop_gradient(target)[:, None]) ** 2)
+
+
+def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, obs: Array,
+                        state: Array, z: Array, zs: Array, log_w: Array, index: Array,
+                        mask: Array | None, *, alpha, beta: float, bound: str,
+                        use_mi: bool) -> Array:
+    """Discrete actor loss with the exact expectation over each agent's own action.
+
+    For agent ``j`` with the others' sampled options ``a^{-j}`` held fixed, and ``c`` its own
+    option::
+
+        J_j(c) = min_k Q_k(s, c, a^{-j}) - alpha log pi^j(c)
+                 + beta [ log q^j(c | a^{-j}) + sum_{k != j} log q^k(a^k | a^{-k}|_{a^j = c}) ]
+                 (- beta log pi^j(c) for the "paper" bound)
+        loss = mean_b [ - sum_j sum_c pi^j(c) J_j(c) - beta sum_j H(pi^j_marginal) ]
+
+    (the last term for the ``"marginal"`` bound, differentiated through every mixture
+    latent; the ``beta`` terms only where ``use_mi``).
+
+    Args:
+        obs: ``[B, N, obs_dim]``; state: ``[B, state_dim]``; z: ``[B, z_size]``;
+        zs, log_w: mixture latents ``[B, M, z_size]`` and log weights ``[B, M]``;
+        index: ``[B, N]`` sampled options of the current policies (constants);
+        mask: ``[B, N, n]`` available actions or ``None``.
+    """
+    n = obs.shape[1]
+
+    def one(o, s, zz, zm, lw, idx, m):
+        logits = policy.dist(o, zz, m)
+        k = logits.shape[-1]
+        logp = jax.nn.log_softmax(logits)  # [N, K]
+        base = jax.nn.one_hot(idx, k, dtype=jnp.float32)  # [N, K]
+        # Joint actions with agent j playing c: [N (j), K (c), N, K].
+        cand = jnp.broadcast_to(base, (n, k, n, k))
+        own = jnp.eye(n, dtype=bool)[:, None, :, None]
+        cand = jnp.where(own, jnp.eye(k, dtype=jnp.float32)[None, :, None, :], cand)
+        q = jax.vmap(jax.vmap(lambda e: jnp.min(q_values(critics, s, e))))(cand)  # [N, K]
+        value = q - alpha * logp
+        extra = 0.0
+        if use_mi:
+            # log q^k(a^k | rest) for every candidate: [N (j), K (c), N (k)].
+            lq = jax.vmap(jax.vmap(lambda e: jnp.sum(
+                e * jax.nn.log_softmax(_q_out(qnets, s, e)), axis=-1)))(cand)
+            value = value + beta * jnp.sum(lq, axis=-1)
+            if bound == "paper":
+                value = value - beta * logp
+            else:
+                p = jnp.einsum("m,mnk->nk", jnp.exp(lw), mixture_probs(policy, o, zm, m))
+                extra = -beta * jnp.sum(-_xlogx(p))
+        return -jnp.sum(jnp.exp(logp) * value) + extra
+
+    if mask is None:
+        mask = jnp.ones(index.shape + (policy.actors.action_dim,), bool)
+    return jnp.mean(jax.vmap(one)(obs, state, z, zs, log_w, index, mask))
+
+
+def actor_loss_continuous(policy: Policy, critics: Critic, qnets: VariationalQ, obs: Array,
+                          state: Array, z: Array, zs: Array, log_w: Array, noise: Array, *,
+                          alpha, beta: float, bound: str, use_mi: bool) -> Array:
+    """Reparameterized actor loss ``-mean_b [min_k Q_k(s, a) - alpha sum_j log pi^j +
+    beta sum_j (H_j + log q^j(u^j | a^{-j}, s))]``, all agents' actions drawn jointly under
+    one ``z`` per transition.
+
+    Args:
+        obs: ``[B, N, obs_dim]``; state: ``[B, state_dim]``; z: ``[B, z_size]``;
+        zs, log_w: mixture latents ``[B, M, z_size]`` and log weights ``[B, M]``;
+        noise: ``[B, N, d]`` standard normal draws.
+    """
+    def one(o, s, zz, zm, lw, eps):
+        smp = sample_from_noise(policy, o, zz, eps)
+        value = jnp.min(q_values(critics, s, smp.enc)) - alpha * jnp.sum(smp.logp)
+        if use_mi:
+            h = policy_entropies(policy, o, zz, zm, lw, smp, bound)
+            value = value + beta * jnp.sum(mi_bound_terms(h, log_q(qnets, s, smp, False)))
+        return -value
+
+    return jnp.mean(jax.vmap(one)(obs, state, z, zs, log_w, noise))
+
+
+def variational_loss(qnets: VariationalQ, state: Array, sample: Sample, discrete: bool) -> Array:
+    """``-mean_{b, j} log q^j(a^j_b | a^{-j}_b, s_b)`` on given joint samples (constants).
+
+    Args:
+        state: ``[B, state_dim]``.
+        sample: a batch of joint samples (:class:`Sample` with leading axis ``B``).
+    """
+    sample = jax.lax.stop_gradient(sample)
+    lq = jax.vmap(lambda s, smp: log_q(qnets, s, smp, discrete))(state, sample)
+    return -jnp.mean(lq)
+
+
+def temperature_loss(log_alpha: Array, entropy_: Array, target_entropy: float) -> Array:
+    """SAC temperature loss ``log_alpha * (H - H_target)``: descending it raises ``alpha``
+    when the mean per-agent entropy ``H`` (a constant) is below the target."""
+    return log_alpha * (jax.lax.stop_gradient(jnp.mean(entropy_)) - target_entropy)
+
+
+def discrete_action_mi(probs: Array, log_w: Array) -> Array:
+    """Exact MI between the actions of agent pairs under the latent mixture, mean over pairs.
+
+    ``p(a^i, a^j | s) = sum_m w_m pi^i(a^i | z_m) pi^j(a^j | z_m)``; the MI of that joint.
+
+    Args:
+        probs: ``[M, N, n]`` per-latent policies; log_w: ``[M]`` mixture log weights.
+
+    Returns:
+        nats (scalar; 0 for one agent).
+    """
+    n = probs.shape[1]
+    if n < 2:
+        return jnp.zeros(())
+    w = jnp.exp(log_w)
+    joint = jnp.einsum("m,mia,mjb->ijab", w, probs, probs)  # [N, N, n, n]
+    marg = jnp.einsum("m,mia->ia", w, probs)
+    outer = marg[:, None, :, None] * marg[None, :, None, :]
+    terms = jax.scipy.special.xlogy(joint, joint) - jax.scipy.special.xlogy(joint, outer)
+    mi = jnp.sum(terms, axis=(-1, -2))
+    off = 1.0 - jnp.eye(n)
+    return jnp.sum(mi * off) / (n * (n - 1))
+
+
+def discrete_latent_mi(probs: Array, log_w: Array) -> Array:
+    """``I(a^j; z | s) = H(sum_m w_m pi^j_m) - sum_m w_m H(pi^j_m)``, mean over agents."""
+    w = jnp.exp(log_w)
+    marg = jnp.einsum("m,mia->ia", w, probs)
+    h_marg = -jnp.sum(_xlogx(marg), -1)
+    h_cond = -jnp.einsum("m,mi->i", w, jnp.sum(_xlogx(probs), -1))
+    return jnp.mean(h_marg - h_cond)

@@ -1,0 +1,291 @@
+"""Decentralized actors, the shared latent, sampling and execution (:func:`act`)."""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from infomarl.envs.spec import EnvSpec
+from infomarl.policies.networks import Actor
+from infomarl.types import Array, PRNGKey
+
+__all__ = ["Policy", "Sample", "init_policy", "sample_actions", "sample_from_noise", "act",
+           "shared_latent", "draw_latent", "mixture_latents", "EXECUTION_LATENTS", "MASK_LOGIT"]
+
+MASK_LOGIT = -1e9  # logit of an unavailable action: probability 0, log-probability finite
+EXECUTION_LATENTS = ("zero", "best")
+
+
+class Policy(eqx.Module):
+    """The decentralized actors: one :class:`~infomarl.policies.networks.Actor` per agent,
+    stacked on a leading axis ``N``, and the execution latent chosen after training.
+
+    Attributes:
+        actors: stacked actors (each leaf has a leading axis ``N``).
+        best_z: ``[z_size]`` the latent ``z*`` the centralized critic rated best (zeros until
+            chosen); ``act(..., z="best")`` uses it.
+        has_best: float32 scalar, 1.0 once ``best_z`` was chosen (a float: the policy is
+            optimised as a whole, and receives a zero gradient there).
+        agents: agent names; the order of every ``[N, ...]`` array.
+        discrete: categorical (``True``) or tanh-Gaussian (``False``) actions.
+        latent: ``"gaussian"`` or ``"categorical"``.
+        z_size: length of the latent input (``latent_dim``, or ``num_latents`` one-hot; 0:
+            no latent).
+        low, high: env bounds of ``Box`` actions.
+    """
+
+    actors: Actor
+    best_z: Array
+    has_best: Array
+    agents: tuple[str, ...] = eqx.field(static=True)
+    discrete: bool = eqx.field(static=True)
+    latent: str = eqx.field(static=True)
+    z_size: int = eqx.field(static=True)
+    low: float = eqx.field(static=True)
+    high: float = eqx.field(static=True)
+
+    @property
+    def num_agents(self) -> int:
+        """``N``."""
+        return len(self.agents)
+
+    @property
+    def obs_dim(self) -> int:
+        """Observation length each actor reads."""
+        return self.actors.in_size - self.z_size
+
+    @property
+    def latent_dim(self) -> int:
+        """Alias of :attr:`z_size` (the latent input's length)."""
+        return self.z_size
+
+    def dist(self, obs: Array, z: Array, mask: Array | None = None):
+        """Distribution parameters for observations ``[N, obs_dim]``, one ``z[z_size]`` and
+        optional available-action masks ``[N, n]``: logits ``[N, n]`` (unavailable actions
+        at ``MASK_LOGIT``) or ``(mean, log_std)`` each ``[N, d]``."""
+        out = eqx.filter_vmap(lambda actor, o: actor(o, z))(self.actors, obs)
+        if self.discrete and mask is not None:
+            out = jnp.where(mask, out, MASK_LOGIT)
+        return out
+
+    def zero_latent(self) -> Array:
+        """The ``z = 0`` execution latent: zeros (Gaussian) or the first value (one-hot)."""
+        if self.latent == "categorical" and self.z_size:
+            return jax.nn.one_hot(0, self.z_size, dtype=jnp.float32)
+        return jnp.zeros(self.z_size, jnp.float32)
+
+    def to_env(self, enc: Array, index: Array) -> Array:
+        """Internal actions -> env actions: option indices ``[N]``, or ``[-1, 1]`` actions
+        ``[N, d]`` mapped affinely onto ``[low, high]``."""
+        if self.discrete:
+            return index
+        return self.low + (enc + 1.0) * 0.5 * (self.high - self.low)
+
+
+def init_policy(key: PRNGKey, spec: EnvSpec, z_size: int, latent: str,
+                hidden: tuple[int, ...]) -> Policy:
+    """Fresh actors for ``spec`` (one per agent, stacked)."""
+    actors = eqx.filter_vmap(lambda k: Actor(spec.obs_dim, z_size, spec.action_dim,
+                                             spec.discrete, hidden, key=k))(
+        jax.random.split(key, spec.num_agents))
+    return Policy(actors, jnp.zeros(z_size, jnp.float32), jnp.zeros((), jnp.float32), spec.agents,
+                  spec.discrete, latent, int(z_size), spec.low, spec.high)
+
+
+def draw_latent(key: PRNGKey, latent: str, z_size: int) -> Array:
+    """``z`` from its prior: ``N(0, I)`` (Gaussian) or a uniform one-hot (categorical)."""
+    if latent == "categorical" and z_size:
+        return jax.nn.one_hot(jax.random.randint(key, (), 0, z_size), z_size,
+                              dtype=jnp.float32)
+    return jax.random.normal(key, (z_size,))
+
+
+def mixture_latents(key: PRNGKey, z: Array, latent: str, z_size: int,
+                    mixture_size: int) -> tuple[Array, Array]:
+    """Latents and weights of the marginal ``pi^j(a | o) = E_z pi^j(a | o, z)``.
+
+    Categorical: every value, weight ``1 / L`` (exact; ``z`` is among them). Gaussian: ``z``
+    itself and ``K = mixture_size`` prior draws, weight ``1 / (K + 1)`` each. No latent: ``z``
+    alone.
+
+    Returns:
+        ``(zs [M, z_size], log_w [M])``.
+    """
+    if z_size == 0:
+        return z[None], jnp.zeros(1)
+    if latent == "categorical":
+        return jnp.eye(z_size, dtype=jnp.float32), jnp.full(z_size, -math.log(z_size))
+    extra = jax.random.normal(key, (mixture_size, z_size))
+    zs = jnp.concatenate([z[None], extra])
+    return zs, jnp.full(mixture_size + 1, -math.log(mixture_size + 1))
+
+
+def shared_latent(key: PRNGKey, t, latent_dim: int, *, categorical: bool = False) -> Array:
+    """The shared latent ``z_t`` drawn with ``fold_in(key, t)``.
+
+    Every agent holding the same ``key`` computes the same ``z_t`` at step ``t`` without
+    communicating.
+
+    Args:
+        key: the common seed.
+        t: the step (int).
+        latent_dim: ``z``'s length (the number of values for a categorical latent).
+        categorical: a uniform one-hot value instead of ``N(0, I)``.
+
+    Returns:
+        ``[latent_dim]``.
+    """
+    return draw_latent(jax.random.fold_in(key, t), "categorical" if categorical else "gaussian",
+                       latent_dim)
+
+
+class Sample(NamedTuple):
+    """A joint action of all agents under one ``z``.
+
+    Attributes:
+        index: ``[N]`` option indices (discrete; zeros for continuous).
+        enc: ``[N, A]``: one-hot options, or the squashed actions ``tanh(u)`` in ``[-1, 1]``.
+        pre: ``[N, A]``: one-hot options, or the pre-tanh Gaussian draws ``u``.
+        logp: ``[N]`` ``log pi^j(a^j | o^j, z)`` of the executed (squashed) actions.
+        logp_mi: ``[N]`` the policy log density in the space of ``q`` (categorical, or the
+            pre-tanh Gaussian).
+    """
+
+    index: Array
+    enc: Array
+    pre: Array
+    logp: Array
+    logp_mi: Array
+
+
+def gaussian_logpdf(x: Array, mean: Array, log_std: Array) -> Array:
+    """Diagonal Gaussian log density, summed over the last axis."""
+    return jnp.sum(-0.5 * ((x - mean) / jnp.exp(log_std)) ** 2 - log_std
+                   - 0.5 * math.log(2 * math.pi), axis=-1)
+
+
+def tanh_log_det(u: Array) -> Array:
+    """``sum log(1 - tanh(u)^2)`` over the last axis, computed stably."""
+    return jnp.sum(2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u)), axis=-1)
+
+
+def sample_from_noise(policy: Policy, obs: Array, z: Array, noise: Array,
+                      mask: Array | None = None) -> Sample:
+    """A joint action from explicit noise (reparameterized; differentiable for Box actions).
+
+    Args:
+        policy: the actors.
+        obs: ``[N, obs_dim]``.
+        z: ``[z_size]``.
+        noise: discrete: ``[N]`` uniform ``(0, 1)`` draws (inverse-CDF sampling); continuous:
+            ``[N, d]`` standard normal draws.
+        mask: ``[N, n]`` available actions (discrete), or ``None``.
+    """
+    if policy.discrete:
+        logits = policy.dist(obs, z, mask)
+        logp_all = jax.nn.log_softmax(logits)
+        cdf = jnp.cumsum(jnp.exp(logp_all), axis=-1)
+        index = jnp.minimum(jnp.sum(cdf < noise[:, None] * cdf[:, -1:], axis=-1),
+                            logits.shape[-1] - 1)
+        onehot = jax.nn.one_hot(index, logits.shape[-1], dtype=jnp.float32)
+        logp = jnp.sum(onehot * logp_all, axis=-1)
+        return Sample(index.astype(jnp.int32), onehot, onehot, logp, logp)
+    mean, log_std = policy.dist(obs, z)
+    u = mean + jnp.exp(log_std) * noise
+    logp_u = gaussian_logpdf(u, mean, log_std)
+    logp = logp_u - tanh_log_det(u)
+    return Sample(jnp.zeros(obs.shape[0], jnp.int32), jnp.tanh(u), u, logp, logp_u)
+
+
+def sample_actions(key: PRNGKey, policy: Policy, obs: Array, z: Array,
+                   mask: Array | None = None) -> Sample:
+    """A joint action ``a ~ pi(. | o, z)`` of all agents under one shared ``z``.
+
+    Args:
+        key: PRNG key.
+        policy: the actors.
+        obs: ``[N, obs_dim]``.
+        z: ``[z_size]``.
+        mask: ``[N, n]`` available actions (discrete), or ``None``.
+    """
+    n = obs.shape[0]
+    if policy.discrete:
+        noise = jax.random.uniform(key, (n,))
+    else:
+        noise = jax.random.normal(key, (n, policy.actors.action_dim))
+    return sample_from_noise(policy, obs, z, noise, mask)
+
+
+def _resolve_latent(policy: Policy, z) -> Array:
+    if z is None or (isinstance(z, str) and z == "zero"):
+        return policy.zero_latent()
+    if isinstance(z, str):
+        if z != "best":
+            raise ValueError(f"unknown `z` {z!r}; pass an array, an int (categorical), or one "
+                             f"of {EXECUTION_LATENTS}")
+        if not isinstance(policy.has_best, jax.core.Tracer) and not float(policy.has_best) > 0.5:
+            raise ValueError("`z='best'`: this policy has no chosen latent z* (train with "
+                             "make_train, or choose one with choose_latent)")
+        return eqx.error_if(policy.best_z, policy.has_best < 0.5,
+                            "z='best': this policy has no chosen latent z*")
+    if policy.latent == "categorical" and jnp.ndim(z) == 0:
+        return jax.nn.one_hot(z, policy.z_size, dtype=jnp.float32)
+    z = jnp.asarray(z, jnp.float32)
+    if z.shape != (policy.z_size,):
+        raise ValueError(f"`z` must be [{policy.z_size}], got shape {z.shape}")
+    return z
+
+
+def act(params, obs, z=None, key: PRNGKey | None = None, *, mask=None) -> Array:
+    """Decentralized actions of all agents: agent ``i`` uses only ``obs^i`` and ``z``.
+
+    Args:
+        params: a :class:`~infomarl.policies.vm3ac.train.Params` or a :class:`Policy`.
+        obs: dict keyed by agent name (stacked in the policy's agent order; other keys such
+            as ``world_state`` are ignored) or an array ``[N, obs_dim]`` in that order.
+        z: ``None`` / ``"zero"``: ``z = 0`` (the first value of a categorical latent);
+            ``"best"``: the critic-chosen ``z*`` stored with the policy; an int (categorical:
+            the latent value); or an array ``[z_size]`` (use :func:`shared_latent` for the
+            shared-seed mode).
+        key: ``None``: the deterministic action (argmax, or ``tanh`` of the Gaussian mean);
+            else a sample.
+        mask: ``[N, n]`` bool available actions (discrete), or a dict of ``[n]`` per agent.
+
+    Returns:
+        env actions: int32 ``[N]`` (discrete) or float ``[N, d]`` in ``[low, high]``.
+
+    Raises:
+        TypeError: ``params`` is neither.
+        ValueError: wrong shapes, missing agents, ``z="best"`` without a chosen ``z*``.
+    """
+    policy = getattr(params, "policy", params)
+    if not isinstance(policy, Policy):
+        raise TypeError(f"`params` must be Params or Policy, got {type(params).__name__}")
+    n, obs_dim = policy.num_agents, policy.obs_dim
+    if isinstance(obs, dict):
+        missing = [a for a in policy.agents if a not in obs]
+        if missing:
+            raise ValueError(f"`obs` is missing agents {missing}")
+        obs = jnp.stack([jnp.ravel(jnp.asarray(obs[a], jnp.float32)) for a in policy.agents])
+    obs = jnp.asarray(obs, jnp.float32)
+    if obs.ndim != 2 or obs.shape != (n, obs_dim):
+        raise ValueError(f"`obs` must be [{n}, {obs_dim}], got shape {obs.shape}")
+    if isinstance(mask, dict):
+        mask = jnp.stack([jnp.asarray(mask[a], bool) for a in policy.agents])
+    if mask is not None:
+        mask = jnp.asarray(mask, bool)
+        if not policy.discrete or mask.shape != (n, policy.actors.action_dim):
+            raise ValueError(f"`mask` must be [{n}, {policy.actors.action_dim}] for discrete "
+                             f"actions, got shape {mask.shape}")
+    z = _resolve_latent(policy, z)
+    if key is not None:
+        smp = sample_actions(key, policy, obs, z, mask)
+        return policy.to_env(smp.enc, smp.index)
+    if policy.discrete:
+        return jnp.argmax(policy.dist(obs, z, mask), axis=-1).astype(jnp.int32)
+    mean, _ = policy.dist(obs, z)
+    return policy.to_env(jnp.tanh(mean), None)
