@@ -184,8 +184,9 @@ def nmc_eig(key: PRNGKey, model, design, num_outer: int, num_inner: int,
 def linear_gaussian_eig(prior_cov: ArrayLike, design: ArrayLike, noise_cov: ArrayLike) -> Array:
     """EIG (nats) of ``y = D theta + eps``, ``theta ~ N(., prior_cov)``, ``eps ~ N(0, noise_cov)``.
 
-    ``0.5 log det(I + noise_cov^-1 D prior_cov D^T)``, computed as
-    ``0.5 [log det(noise_cov + D prior_cov D^T) - log det(noise_cov)]`` with Cholesky factors.
+    ``0.5 log det(I + noise_cov^-1 D prior_cov D^T)``, computed as the difference of the
+    entropies of ``y`` and of the noise, ``H[N(0, noise_cov + D prior_cov D^T)] -
+    H[N(0, noise_cov)]`` (numpyro's ``MultivariateNormal``, in a cached jitted function).
 
     Args:
         prior_cov: prior covariance ``[P, P]``.
@@ -223,10 +224,11 @@ def linear_gaussian_eig(prior_cov: ArrayLike, design: ArrayLike, noise_cov: Arra
         raise ValueError(f"`noise_cov` must be a scalar, [{num_rows}] or [{num_rows}, "
                          f"{num_rows}], got shape {jnp.shape(noise_cov)}")
     noise = check_cov("noise_cov", noise)
-    total = noise + design @ prior_cov @ jnp.swapaxes(design, -1, -2)
+    return _linear_gaussian_eig(prior_cov, design, noise)
 
-    def log_det(a):
-        return 2.0 * jnp.sum(jnp.log(jnp.diagonal(jnp.linalg.cholesky(a), axis1=-2, axis2=-1)),
-                             -1)
 
-    return 0.5 * (log_det(total) - log_det(noise))
+@jax.jit
+def _linear_gaussian_eig(prior_cov: Array, design: Array, noise: Array) -> Array:
+    marginal = noise + design @ prior_cov @ jnp.swapaxes(design, -1, -2)
+    return (dist.MultivariateNormal(covariance_matrix=marginal).entropy()
+            - dist.MultivariateNormal(covariance_matrix=noise).entropy())
