@@ -104,8 +104,8 @@ class GaussianSensor(AbstractSensor):
     Example:
         >>> import jax.numpy as jnp
         >>> sensor = GaussianSensor(sigma=0.1)
-        >>> sensor.log_likelihood(jnp.array(1.0), jnp.array(1.0))  # doctest: +ELLIPSIS
-        Array(1.38..., dtype=float32)
+        >>> float(sensor.log_likelihood(jnp.array(1.0), jnp.array(1.0)))  # doctest: +ELLIPSIS
+        1.38...
     """
 
     sigma: float | Array
