@@ -5,7 +5,10 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpyro
+import numpyro.distributions as dist
 import pytest
+from scipy import integrate
 
 from infomarl.inference.belief import ParticleBelief
 from infomarl.inference.information import (
@@ -82,3 +85,25 @@ def test_bad_nmc_and_closed_form_inputs():
         nmc_eig(key, linear_gaussian_model, jnp.asarray(DESIGN_3X2), 10, 10, "y")
     with pytest.raises(TypeError, match="model"):
         nmc_eig(key, "model", jnp.asarray(DESIGN_3X2), 10, 10)
+
+
+def uniform_scale_model(design, y=None):
+    """``theta ~ U(1, 2)``, ``y ~ U(0, design * theta)``: the support of ``y`` moves with theta."""
+    theta = numpyro.sample("theta", dist.Uniform(1.0, 2.0))
+    numpyro.sample("obs", dist.Uniform(0.0, design * theta), obs=y)
+
+
+def test_nmc_eig_where_the_support_depends_on_the_latents():
+    # EIG = E[-log theta] - H(y) with p(y) = log 2 (y <= 1), log(2 / y) (1 < y < 2): 0.1590 by
+    # quadrature. An inner draw theta' < y must score -inf (numpyro's support check, kept for a
+    # parameter-dependent support); scoring it 1/theta' instead gives -0.02. NMC bias c / M with
+    # c = (E_y[E_theta p(y|theta)^2 / p(y)^2] - 1) / 2 = 0.155 (quadrature): 3e-4 at M = 500,
+    # inside 3 s.e. (~0.026 at N = 2000).
+    def p(y):
+        return math.log(2.0) if y <= 1 else math.log(2.0 / y)
+
+    entropy_y = sum(integrate.quad(lambda y: -p(y) * math.log(p(y)), a, b)[0]
+                    for a, b in ((0.0, 1.0), (1.0, 2.0)))
+    ref = (1.0 - 2.0 * math.log(2.0)) + entropy_y
+    res = nmc_eig(jax.random.key(0), uniform_scale_model, jnp.asarray(1.0), 2000, 500)
+    assert abs(float(res.eig) - ref) < 3 * float(res.stderr)
