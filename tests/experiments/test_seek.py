@@ -44,10 +44,11 @@ def test_arrival_times_agree_with_otto(env, policy):
     assert abs(stats["mean"] - ref) <= tol, (stats["mean"], stats["mean_se"], ref)
 
 
+@pytest.mark.slow
 def test_results_do_not_depend_on_batching(env):
     pol = make_seeking_policy("greedy")  # the cheapest to compile; the runner is the same
     a = run_episodes(jax.random.key(3), env, pol, 12, batch=4, chunk=4)
-    b = run_episodes(jax.random.key(3), env, pol, 12, batch=12, chunk=4,
+    b = run_episodes(jax.random.key(3), env, pol, 12, batch=6, chunk=4,
                      advance=make_advance(env, pol, 4))
     np.testing.assert_array_equal(a.arrival, b.arrival)
     np.testing.assert_array_equal(a.initial_hit, b.initial_hit)

@@ -214,8 +214,9 @@ def test_hit_eig_equals_the_exact_sum():
     np.testing.assert_allclose(float(one.eig), float(res.eig[0]), rtol=1e-5)
 
 
-@pytest.mark.parametrize("sensor", [PoissonSensor(dt=2.0), ThresholdSensor(threshold=0.05)],
-                         ids=["poisson", "threshold"])
+@pytest.mark.parametrize("sensor", [
+    PoissonSensor(dt=2.0), pytest.param(ThresholdSensor(threshold=0.05), marks=pytest.mark.slow)],
+    ids=["poisson", "threshold"])
 def test_scenario_eig_equals_particle_exact_and_mc(sensor):
     sc = _scenario(sensor)
     b = GridBelief.from_prior(sc, (10, 6), log_rates=[0.0, 1.0])
@@ -309,3 +310,12 @@ def test_hit_model_from_the_library_scenario():
         HitModel.from_scenario(_scenario(ThresholdSensor(threshold=0.1)), 15, 1.0)
     with pytest.raises(ValueError, match="grid_size"):
         HitModel.from_scenario(sc, 14, 1.0)
+
+
+def test_public_eig_dispatches_to_the_grid_belief():
+    m = HitModel.otto(2, 1.0, 2.0)
+    b = GridBelief(m.initial_log_belief()[1], (0.0, 0.0), (1.0, 1.0))
+    cand = jnp.array([[8, 9], [9, 10]])
+    via = information.expected_information_gain(jax.random.key(0), b, m, cand)
+    np.testing.assert_allclose(np.asarray(via.eig),
+                               np.asarray(b.expected_information_gain(None, m, cand).eig))
