@@ -93,9 +93,9 @@ def ibis_comparable(scenario, figures, n=10_000, num_steps=300, repeat=5):
                       ["median_s"])
         return float(np.median(ts)), out
 
-    results = {}
+    results, move_evals = {}, {}
     for label, options in (("", pf.FilterOptions()),
-                           ("adaptive_", pf.FilterOptions(num_mcmc_steps=2, max_mcmc_steps=20))):
+                           ("fixed5_", pf.FilterOptions(max_mcmc_steps=None))):
         total, (final, infos) = timed(options)
         moves = np.asarray(infos.num_moves)
         mcmc = np.asarray(infos.num_mcmc_steps)
@@ -105,6 +105,7 @@ def ibis_comparable(scenario, figures, n=10_000, num_steps=300, repeat=5):
         evals = n * (np.asarray(infos.num_stages).sum() + moves.sum()
                      + (mcmc * log_len).sum())
         results[label] = total
+        move_evals[label] = n * float((mcmc * log_len).sum())
         figures.update({
             f"ibis_{label}total_s": total,
             f"ibis_{label}steps": num_steps,
@@ -121,6 +122,10 @@ def ibis_comparable(scenario, figures, n=10_000, num_steps=300, repeat=5):
     step_s = t_plain / num_steps
     moves_total = figures["ibis_moves"]
     move_s = (results[""] - step_s * num_steps) / max(moves_total, 1)
+    # The moves' share of the run against their MH evaluations (K x N x log length each).
+    for label in results:
+        figures[f"ibis_{label}moves_over_floor"] = (
+            (results[label] - step_s * num_steps) / (move_evals[label] * per_eval))
     figures.update({
         "ibis_time_per_plain_step_ms": 1e3 * step_s,
         "ibis_plain_step_over_floor": step_s / (n * per_eval),
@@ -162,7 +167,7 @@ def kernels(scenario, figures, per_eval):
     # Resample-move: one stage that always resamples, K = 5 RWMH steps over a 300-long log.
     n, log_len, steps = 10_000, 300, 5
     move = jax.jit(pf.build_kernel(ess_threshold=1.0, max_tempering_stages=1,
-                                   num_mcmc_steps=steps).step)
+                                   num_mcmc_steps=steps, max_mcmc_steps=None).step)
     state, xy, y = _filled_state(key, scenario, n, log_len)
     state = state._replace(log=state.log._replace(count=jnp.asarray(log_len - 1, jnp.int32)))
     t_move = timeit(move, key, state, scenario, xy[-1], y[-1], repeat=10)

@@ -94,8 +94,8 @@ class UpdateInfo(NamedTuple):
             rejuvenation target (see ``MeasurementLog``).
         num_stages: tempering stages used (1 for an ordinary reweighting, 0 for an outlier).
         num_moves: resample-move rounds performed.
-        num_mcmc_steps: MCMC steps per particle performed, summed over the moves (equals
-            ``num_moves * FilterOptions.num_mcmc_steps`` unless the step count adapts).
+        num_mcmc_steps: MCMC steps per particle performed, summed over the moves (between
+            the bounds of ``FilterOptions.mcmc_step_range`` per move).
     """
 
     ess: Array
@@ -229,14 +229,16 @@ class FilterOptions:
 
     Attributes:
         ess_threshold: resample-move when ``ESS < ess_threshold * N`` (fraction in (0, 1]).
-        num_mcmc_steps: ``K``, MCMC steps per particle after each resampling (>= 0); with
-            ``max_mcmc_steps`` the *minimum* number of steps.
-        max_mcmc_steps: if larger than ``num_mcmc_steps``, the number of steps adapts to the
-            diversity reached (as ``particles``' IBIS does): after ``num_mcmc_steps`` steps,
-            moves continue while the mean squared jump of the particles from their resampled
-            positions (whitened by the cloud's covariance) still grows by more than
-            ``jump_tolerance`` (relative) per step, up to ``max_mcmc_steps``. ``None``
-            (default): exactly ``num_mcmc_steps``.
+        num_mcmc_steps: ``K``, the (minimum) number of MCMC steps per particle after each
+            resampling (>= 0; 0: resample without moving).
+        max_mcmc_steps: the number of steps adapts to the diversity reached (as
+            ``particles``' IBIS does): after ``num_mcmc_steps`` steps, moves continue while the
+            mean squared jump of the particles from their resampled positions (whitened by the
+            cloud's covariance) still grows by more than ``jump_tolerance`` (relative) per
+            step, up to ``max_mcmc_steps`` (default 30). ``None``, or a value
+            ``<= num_mcmc_steps``: exactly ``num_mcmc_steps``. A fixed 5 steps left the
+            posterior of a sharp-edged release 20-50 % too narrow (measured against an exact
+            grid); the adaptive default spends the steps where the cloud still spreads.
         jump_tolerance: the relative growth of the mean squared jump below which adaptive
             moves stop (> 0).
         move: ``"rwmh"`` (random-walk Metropolis with covariance ``s^2 * Sigma`` where
@@ -254,13 +256,15 @@ class FilterOptions:
 
     Example:
         >>> opts = FilterOptions(num_mcmc_steps=3, max_mcmc_steps=12)
+        >>> opts.mcmc_step_range
+        (3, 12)
         >>> opts.replace(move="hmc").move
         'hmc'
     """
 
     ess_threshold: float = 0.5
     num_mcmc_steps: int = 5
-    max_mcmc_steps: int | None = None
+    max_mcmc_steps: int | None = 30
     jump_tolerance: float = 0.1
     move: str = "rwmh"
     resampling: str | Callable = "systematic"
@@ -281,9 +285,9 @@ class FilterOptions:
             raise ValueError(
                 f"`num_mcmc_steps` must be an integer >= 0, got {self.num_mcmc_steps!r}")
         if self.max_mcmc_steps is not None and (
-                not is_int(self.max_mcmc_steps) or self.max_mcmc_steps < self.num_mcmc_steps):
-            raise ValueError(f"`max_mcmc_steps` must be None or an integer >= num_mcmc_steps "
-                             f"= {self.num_mcmc_steps}, got {self.max_mcmc_steps!r}")
+                not is_int(self.max_mcmc_steps) or self.max_mcmc_steps < 0):
+            raise ValueError(f"`max_mcmc_steps` must be None or an integer >= 0, got "
+                             f"{self.max_mcmc_steps!r}")
         if not float(self.jump_tolerance) > 0:
             raise ValueError(f"`jump_tolerance` must be > 0, got {self.jump_tolerance!r}")
         if self.move not in MOVE_METHODS:
@@ -306,8 +310,10 @@ class FilterOptions:
     @property
     def mcmc_step_range(self) -> tuple[int, int]:
         """``(minimum, maximum)`` MCMC steps per move."""
-        top = self.num_mcmc_steps if self.max_mcmc_steps is None else self.max_mcmc_steps
-        return self.num_mcmc_steps, top
+        k = self.num_mcmc_steps
+        if self.max_mcmc_steps is None or k == 0:
+            return k, k
+        return k, max(k, self.max_mcmc_steps)
 
 
 def as_options(options: FilterOptions | None = None, **kwargs) -> FilterOptions:

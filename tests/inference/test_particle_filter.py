@@ -294,8 +294,9 @@ def test_unconstrained_roundtrip():
 
 def test_filter_options_are_the_one_way_options_travel():
     scenario = linear_scenario(sigma=0.1)
-    opts = pf.FilterOptions(num_mcmc_steps=3, resampling="stratified")
-    assert hash(opts) == hash(pf.FilterOptions(num_mcmc_steps=3, resampling="stratified"))
+    opts = pf.FilterOptions(num_mcmc_steps=3, max_mcmc_steps=None, resampling="stratified")
+    assert hash(opts) == hash(pf.FilterOptions(num_mcmc_steps=3, max_mcmc_steps=None,
+                                               resampling="stratified"))
     assert opts.replace(move="hmc").move == "hmc" and opts.move == "rwmh"
     state = pf.init(jax.random.key(0), scenario, 200, 4)
     xy, y = jnp.array([1.0, 0.0]), jnp.array(1.2)
@@ -305,9 +306,12 @@ def test_filter_options_are_the_one_way_options_travel():
     by_options, info = jax.jit(kernel.step)(jax.random.key(1), state, scenario, xy, y)
     assert bool(info.resampled)  # the options (stratified, K = 3) are exercised
     assert int(info.num_mcmc_steps) == 3 * int(info.num_moves)
-    by_keywords, _ = jax.jit(pf.build_kernel(num_mcmc_steps=3, resampling="stratified"))(
-        jax.random.key(1), state, scenario, xy, y)
     by_update, _ = pf.update(jax.random.key(1), state, scenario, xy, y, options=opts)
+    size = pf._jitted_update._cache_size()
+    # The keyword form builds equal options: the same compiled program, the same result.
+    by_keywords, _ = pf.update(jax.random.key(1), state, scenario, xy, y, num_mcmc_steps=3,
+                               max_mcmc_steps=None, resampling="stratified")
+    assert pf._jitted_update._cache_size() == size
     bound = pf.bind(scenario, opts)
     by_bind, _ = jax.jit(bound.step)(jax.random.key(1), bound.init(jax.random.key(0), 200, 4),
                                      xy, y)
@@ -324,7 +328,7 @@ def test_filter_options_are_the_one_way_options_travel():
 
 @pytest.mark.parametrize(
     ("kwargs", "match"),
-    [({"max_mcmc_steps": 2, "num_mcmc_steps": 5}, "max_mcmc_steps"),
+    [({"max_mcmc_steps": -1}, "max_mcmc_steps"), ({"max_mcmc_steps": 2.5}, "max_mcmc_steps"),
      ({"jump_tolerance": 0.0}, "jump_tolerance"), ({"target_acceptance": 1.5}, "target_acc"),
      ({"step_scale": -1.0}, "step_scale"), ({"max_tempering_stages": 0}, "max_tempering"),
      ({"adapt_step": 1}, "adapt_step")],
