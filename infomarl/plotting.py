@@ -19,8 +19,10 @@ __all__ = ["plot_filter_run", "plot_localization", "posterior_histogram2d", "pos
 
 def new_figure(nrows: int = 1, ncols: int = 1, **kwargs):
     """``(fig, axes)`` like ``plt.subplots``, without pyplot (no global state, no backend)."""
+    grid = {k: kwargs.pop(k) for k in ("squeeze", "sharex", "sharey", "subplot_kw",
+                                        "gridspec_kw") if k in kwargs}
     fig = Figure(**kwargs)
-    axes = fig.subplots(nrows, ncols)
+    axes = fig.subplots(nrows, ncols, **grid)
     return fig, axes
 
 
