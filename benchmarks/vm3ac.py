@@ -160,11 +160,11 @@ def _mpe() -> dict:
     return out
 
 
-def _smax() -> dict:
+def _smax(maps=("3m", "2s3z")) -> dict:
     from infomarl.experiments.train import make_env
 
     out = {"env_steps_per_seed": SMAX_STEPS, "seeds": SMAX_SEEDS}
-    for map_name in ("3m", "2s3z"):
+    for map_name in maps:
         env = make_env(f"smax:{map_name}")
         res = {}
         for name in ("masac", "vm3ac_marginal"):
@@ -181,7 +181,12 @@ def _smax() -> dict:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.vm3ac")
     parser.add_argument("--parts", default="matrix,mpe,smax")
+    parser.add_argument("--mpe-steps", type=int, default=MPE_STEPS)
+    parser.add_argument("--smax-steps", type=int, default=SMAX_STEPS)
+    parser.add_argument("--smax-maps", default="3m,2s3z")
     args = parser.parse_args(argv or [])
+    global MPE_STEPS, SMAX_STEPS
+    MPE_STEPS, SMAX_STEPS = args.mpe_steps, args.smax_steps
     parts = args.parts.split(",")
     figures = {"device": jax.devices()[0].device_kind, "seeds_matrix": SEEDS}
     start = time.perf_counter()
@@ -190,7 +195,7 @@ def main(argv: list[str] | None = None) -> None:
     if "mpe" in parts:
         figures["mpe"] = _mpe()
     if "smax" in parts:
-        figures["smax"] = _smax()
+        figures["smax"] = _smax(tuple(args.smax_maps.split(",")))
     figures["total_s"] = time.perf_counter() - start
     emit("vm3ac", figures)
 

@@ -26,7 +26,6 @@ from tqdm.auto import tqdm
 from infomarl import __version__
 from infomarl.checkpoint import CheckpointError, load_checkpoint, read_header, save_checkpoint
 from infomarl.envs.matrix_game import GAMES, MatrixGame
-from infomarl.envs.pettingzoo import from_pettingzoo
 from infomarl.envs.spec import EnvSpec, env_spec
 from infomarl.policies import vm3ac
 
@@ -101,6 +100,8 @@ def make_env(name: str, kwargs: dict | None = None):
         except ValueError as err:
             raise ValueError(f"unknown JaxMARL env {arg!r}: {err}") from err
     if kind == "pettingzoo" and arg:
+        from infomarl.envs.pettingzoo import from_pettingzoo
+
         try:
             module = importlib.import_module(arg)
         except ImportError as err:

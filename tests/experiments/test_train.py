@@ -53,6 +53,7 @@ def _cli(out, *extra):
             "--learner-kwargs", json.dumps(LEARNER), "--no-progress", "--out", str(out), *extra]
 
 
+@pytest.mark.slow  # three `infomarl train` processes: ~7 min on a loaded 2-core CPU
 def test_sigkill_then_resume_ends_at_the_uninterrupted_run(tmp_path):
     env = {**os.environ, "JAX_PLATFORMS": "cpu",
            # One compilation for the three processes (JAX's persistent cache).

@@ -49,6 +49,7 @@ def test_smoke_jaxmarl_mpe():
     assert returns.shape == (2,) and bool(jnp.all(returns < 0))  # distances are penalised
 
 
+@pytest.mark.slow  # SMAX compiles for minutes on a loaded 2-core CPU
 def test_smax_masks_are_honoured_and_wins_are_counted():
     """SMAX 3m (JaxMARL, heuristic enemy): every stored action is available under the mask
     stored with it (exploration and policy actions alike); the chunk metrics and the
