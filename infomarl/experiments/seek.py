@@ -145,7 +145,7 @@ def _compact(carry: _Carry, num_episodes: int, factor: int = 8) -> _Carry:
 
 def run_episodes(key: PRNGKey, env: SourceSeeking, policy: SeekingHeuristic,
                  num_episodes: int, *, batch: int = 256, chunk: int = 8,
-                 progress: bool = False, advance=None) -> EpisodeResults:
+                 progress: bool = False, advance=None, compact: bool = True) -> EpisodeResults:
     """Run ``num_episodes`` episodes to their ends on ``batch`` parallel slots (``vmap``).
 
     Slots run episodes back to back (see :func:`make_advance`), in jitted chunks of ``chunk``
@@ -163,6 +163,8 @@ def run_episodes(key: PRNGKey, env: SourceSeeking, policy: SeekingHeuristic,
         chunk: steps per jitted call.
         progress: show a progress bar over episodes.
         advance: a prebuilt :func:`make_advance` for this env, policy and chunk (optional).
+        compact: move the stragglers to fewer slots (each smaller slot count compiles
+            ``advance`` once more: worth it for long runs, not for a few hundred episodes).
 
     Returns:
         :class:`EpisodeResults`.
@@ -179,7 +181,8 @@ def run_episodes(key: PRNGKey, env: SourceSeeking, policy: SeekingHeuristic,
         now = int(carry.finished)
         bar.update(now - done)
         done = now
-        carry = _compact(carry, num_episodes)
+        if compact:
+            carry = _compact(carry, num_episodes)
     wall = time.perf_counter() - start
     bar.close()
     arrival = np.asarray(carry.arrival)

@@ -36,7 +36,8 @@ def test_arrival_times_agree_with_otto(env, policy):
     # 300 episodes: our standard error ~0.65, OTTO's 0.7; the means must agree within 3
     # combined standard errors (a 0.3% false-alarm rate for a correct model). The >= 1000
     # episode comparison is in benchmarks/seek.py.
-    res = run_episodes(jax.random.key(11), env, make_seeking_policy(policy), 300, batch=150)
+    res = run_episodes(jax.random.key(11), env, make_seeking_policy(policy), 300, batch=150,
+                       compact=False)  # one compilation
     stats = summarize(res, env.max_steps)
     assert stats["failure_rate"] == 0.0
     ref, ref_se = OTTO[policy]
@@ -47,8 +48,8 @@ def test_arrival_times_agree_with_otto(env, policy):
 @pytest.mark.slow
 def test_results_do_not_depend_on_batching(env):
     pol = make_seeking_policy("greedy")  # the cheapest to compile; the runner is the same
-    a = run_episodes(jax.random.key(3), env, pol, 12, batch=4, chunk=4)
-    b = run_episodes(jax.random.key(3), env, pol, 12, batch=6, chunk=4,
+    a = run_episodes(jax.random.key(3), env, pol, 12, batch=4, chunk=4, compact=False)
+    b = run_episodes(jax.random.key(3), env, pol, 12, batch=8, chunk=4,  # compacts to 1 slot
                      advance=make_advance(env, pol, 4))
     np.testing.assert_array_equal(a.arrival, b.arrival)
     np.testing.assert_array_equal(a.initial_hit, b.initial_hit)
