@@ -179,13 +179,13 @@ def _smax(maps=("3m", "2s3z")) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
+    global MPE_STEPS, SMAX_STEPS
     parser = argparse.ArgumentParser(prog="python -m benchmarks.vm3ac")
     parser.add_argument("--parts", default="matrix,mpe,smax")
     parser.add_argument("--mpe-steps", type=int, default=MPE_STEPS)
     parser.add_argument("--smax-steps", type=int, default=SMAX_STEPS)
     parser.add_argument("--smax-maps", default="3m,2s3z")
     args = parser.parse_args(argv or [])
-    global MPE_STEPS, SMAX_STEPS
     MPE_STEPS, SMAX_STEPS = args.mpe_steps, args.smax_steps
     parts = args.parts.split(",")
     figures = {"device": jax.devices()[0].device_kind, "seeds_matrix": SEEDS}

@@ -47,6 +47,65 @@ def _check(policy, num_episodes, mode):
         _resolve_latent(policy, "best")  # a clear error without a chosen z*
 
 
+_ROUNDS: dict = {}  # (id(env), envs per round, mode, max_steps) -> (env, (E, jitted round))
+
+
+def _make_round(env, per_round: int, mode: str, max_steps: int):
+    """``(E, round(key, policy) -> (returns [E], won [E], length [E]))``, jitted once per env,
+    mode and cap (the policy is an argument: every seed reuses the compilation)."""
+    probe = vectorize(env, 1)
+    vec = probe if per_round == 1 else vectorize(env, per_round, probe.spec)
+    spec = vec.spec
+
+    def choose(policy, key_t, seed_key, t, obs, mask):
+        m = mask if spec.action_masks else None
+        if mode == "sample":
+            key_z, key_a = jax.random.split(key_t)
+            z = draw_latent(key_z, policy.latent, policy.z_size)
+            smp = sample_actions(key_a, policy, obs, z, m)
+            return policy.to_env(smp.enc, smp.index)
+        if mode == "shared":
+            z = shared_latent(seed_key, t, policy.z_size,
+                              categorical=policy.latent == "categorical")
+        else:
+            z = policy.best_z if mode == "best" else policy.zero_latent()
+        out = policy.dist(obs, z, m)
+        if spec.discrete:
+            return jnp.argmax(out, axis=-1).astype(jnp.int32)
+        return policy.to_env(jnp.tanh(out[0]), None)
+
+    @jax.jit
+    def one_round(key, policy):
+        key_reset, key_shared, key_loop = jax.random.split(key, 3)
+        e = vec.num_envs
+        seeds = jax.random.split(key_shared, e)
+        env_state, obs, _, mask = vec.reset(key_reset)
+        zeros = jnp.zeros(e, jnp.float32)
+        init = (jnp.zeros((), jnp.int32), env_state, obs, mask, zeros, jnp.zeros(e, bool),
+                jnp.zeros(e, bool), jnp.zeros(e, jnp.int32), key_loop)
+
+        def cond(c):
+            return (~jnp.all(c[5])) & (c[0] < max_steps)
+
+        def body(c):
+            t, env_state, obs, mask, total, finished, won, length, k = c
+            k, key_t, key_step = jax.random.split(k, 3)
+            acts = jax.vmap(lambda kt, sd, o, m: choose(policy, kt, sd, t, o, m))(
+                jax.random.split(key_t, e), seeds, obs, mask)
+            st = vec.step(key_step, env_state, acts)
+            live = ~finished
+            total = total + jnp.where(live, st.reward, 0.0)
+            won = won | (live & st.won)
+            length = length + live.astype(jnp.int32)
+            return (t + 1, st.env_state, st.obs, st.mask, total, finished | st.done, won,
+                    length, k)
+
+        out = jax.lax.while_loop(cond, body, init)
+        return out[4], out[6], out[7]
+
+    return vec.num_envs, one_round
+
+
 def evaluate_episodes(key: PRNGKey, policy: Policy, env, num_episodes: int, *,
                       mode: str = "zero", max_steps: int = 10_000) -> EvalResult:
     """Run ``num_episodes`` episodes under decentralized execution.
@@ -67,60 +126,13 @@ def evaluate_episodes(key: PRNGKey, policy: Policy, env, num_episodes: int, *,
         ValueError: unknown mode, ``num_episodes`` not positive, ``"best"`` without ``z*``.
     """
     _check(policy, num_episodes, mode)
-    probe = vectorize(env, 1)
-    per_round = probe.max_envs or num_episodes
-    vec = probe if per_round == 1 else vectorize(env, per_round, probe.spec)
-    spec = vec.spec
-    categorical = policy.latent == "categorical"
-    max_steps = int(max_steps)
-
-    def choose(key_t, seed_key, t, obs, mask):
-        m = mask if spec.action_masks else None
-        if mode == "sample":
-            key_z, key_a = jax.random.split(key_t)
-            z = draw_latent(key_z, policy.latent, policy.z_size)
-            smp = sample_actions(key_a, policy, obs, z, m)
-            return policy.to_env(smp.enc, smp.index)
-        if mode == "shared":
-            z = shared_latent(seed_key, t, policy.z_size, categorical=categorical)
-        else:
-            z = policy.best_z if mode == "best" else policy.zero_latent()
-        out = policy.dist(obs, z, m)
-        if spec.discrete:
-            return jnp.argmax(out, axis=-1).astype(jnp.int32)
-        return policy.to_env(jnp.tanh(out[0]), None)
-
-    @jax.jit
-    def one_round(key):
-        key_reset, key_shared, key_loop = jax.random.split(key, 3)
-        e = vec.num_envs
-        seeds = jax.random.split(key_shared, e)
-        env_state, obs, _, mask = vec.reset(key_reset)
-        zeros = jnp.zeros(e, jnp.float32)
-        init = (jnp.zeros((), jnp.int32), env_state, obs, mask, zeros, jnp.zeros(e, bool),
-                jnp.zeros(e, bool), jnp.zeros(e, jnp.int32), key_loop)
-
-        def cond(c):
-            return (~jnp.all(c[5])) & (c[0] < max_steps)
-
-        def body(c):
-            t, env_state, obs, mask, total, finished, won, length, k = c
-            k, key_t, key_step = jax.random.split(k, 3)
-            acts = jax.vmap(lambda kt, sd, o, m: choose(kt, sd, t, o, m))(
-                jax.random.split(key_t, e), seeds, obs, mask)
-            st = vec.step(key_step, env_state, acts)
-            live = ~finished
-            total = total + jnp.where(live, st.reward, 0.0)
-            won = won | (live & st.won)
-            length = length + live.astype(jnp.int32)
-            return (t + 1, st.env_state, st.obs, st.mask, total, finished | st.done, won,
-                    length, k)
-
-        out = jax.lax.while_loop(cond, body, init)
-        return out[4], out[6], out[7]
-
-    rounds = -(-num_episodes // vec.num_envs)
-    parts = [one_round(k) for k in jax.random.split(key, rounds)]
+    per_round = vectorize(env, 1).max_envs or num_episodes
+    sig = (id(env), per_round, mode, int(max_steps))
+    if sig not in _ROUNDS:
+        _ROUNDS[sig] = (env, _make_round(env, per_round, mode, int(max_steps)))
+    vec_envs, one_round = _ROUNDS[sig][1]
+    rounds = -(-num_episodes // vec_envs)
+    parts = [one_round(k, policy) for k in jax.random.split(key, rounds)]
     cat = [jnp.concatenate([p[i] for p in parts])[:num_episodes] for i in range(3)]
     return EvalResult(*cat)
 
