@@ -6,9 +6,9 @@ behind the few functions here so the rest of infomarl does not care which is ins
 
 from __future__ import annotations
 
+import importlib.metadata
 from collections.abc import Mapping
 
-import arviz as az
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,11 +19,19 @@ from infomarl.types import PRNGKey
 
 __all__ = ["to_inference_data", "summary", "rhat", "ess", "ARVIZ_MAJOR"]
 
+def _az():
+    """arviz, imported where it is used (``import infomarl`` does not import it)."""
+    import arviz
+
+    return arviz
+
+
 #: Major version of the installed arviz (0: InferenceData, 1: DataTree).
-ARVIZ_MAJOR = int(az.__version__.split(".")[0])
+ARVIZ_MAJOR = int(importlib.metadata.version("arviz").split(".")[0])
 
 
 def _from_posterior_dict(posterior: Mapping[str, np.ndarray], sample_stats=None):
+    az = _az()
     if ARVIZ_MAJOR >= 1:
         groups = {"posterior": dict(posterior)}
         if sample_stats:
@@ -47,7 +55,7 @@ def to_inference_data(data, key: PRNGKey | None = None):
         belief also gets ``sample_stats.ess_weights`` (the importance ESS).
     """
     if hasattr(data, "get_samples") and hasattr(data, "run"):
-        return az.from_numpyro(data)
+        return _az().from_numpyro(data)
     stats = None
     if isinstance(data, ParticleBelief):
         w = np.asarray(data.weights())
@@ -76,6 +84,7 @@ def to_inference_data(data, key: PRNGKey | None = None):
 
 
 def _as_data(data):
+    az = _az()
     is_az = isinstance(data, az.InferenceData) if hasattr(az, "InferenceData") else False
     if is_az or type(data).__name__ == "DataTree":
         return data
@@ -84,7 +93,7 @@ def _as_data(data):
 
 def summary(data, **kwargs):
     """``arviz.summary`` of a belief, samples or arviz data (a pandas DataFrame)."""
-    return az.summary(_as_data(data), **kwargs)
+    return _az().summary(_as_data(data), **kwargs)
 
 
 def _per_variable(result) -> dict[str, float]:
@@ -100,9 +109,9 @@ def _per_variable(result) -> dict[str, float]:
 
 def rhat(data) -> dict[str, float]:
     """Split-R-hat per source parameter (needs several chains to be meaningful)."""
-    return _per_variable(az.rhat(_as_data(data)))
+    return _per_variable(_az().rhat(_as_data(data)))
 
 
 def ess(data) -> dict[str, float]:
     """Bulk effective sample size per source parameter."""
-    return _per_variable(az.ess(_as_data(data)))
+    return _per_variable(_az().ess(_as_data(data)))

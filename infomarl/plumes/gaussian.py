@@ -99,6 +99,15 @@ class GaussianPlume(AbstractPlume):
             Static.
         min_distance: downwind distance (m, > 0) below which the plume is evaluated at
             ``min_distance``.
+        upwind_taper: width ``w`` (m, >= 0) of a smooth onset of the plume at the source. With
+            ``w = 0`` (default) the concentration jumps from its value at ``min_distance`` to
+            exactly zero as a sensor crosses from downwind to upwind of the source: a sharp
+            edge of the likelihood in the source position, on which gradient-based samplers
+            (NUTS, HMC moves) diverge. With ``w > 0`` the concentration is multiplied by the
+            smoothstep ``s(t) = t^2 (3 - 2 t)``, ``t = clip(downwind / w, 0, 1)``: still exactly
+            zero upwind, unchanged beyond ``w`` downwind, continuously differentiable in
+            between. A modelling choice (it changes the likelihood within ``w`` of the source):
+            keep ``w`` well below the posterior's spread in the downwind direction.
 
     Example:
         >>> import jax.numpy as jnp
@@ -116,6 +125,7 @@ class GaussianPlume(AbstractPlume):
     sensor_height: float | Array = 1.0
     urban: bool = eqx.field(default=False, static=True)
     min_distance: float | Array = 1.0
+    upwind_taper: float | Array = 0.0
 
     def __check_init__(self):
         if not isinstance(self.stability, str) or self.stability not in STABILITY_CLASSES:
@@ -130,6 +140,7 @@ class GaussianPlume(AbstractPlume):
         _check("release_height", self.release_height, allow_zero=True)
         _check("sensor_height", self.sensor_height, allow_zero=True)
         _check("min_distance", self.min_distance, allow_zero=False)
+        _check("upwind_taper", self.upwind_taper, allow_zero=True)
 
     def sigmas(self, downwind_distance: ArrayLike) -> tuple[Array, Array]:
         """Briggs (1973) horizontal and vertical dispersion coefficients.
@@ -197,6 +208,9 @@ class GaussianPlume(AbstractPlume):
         exponent = jnp.where(is_downwind, exponent, 0.0)
         reflection = 1.0 + jnp.exp(-2.0 * z * h * inv_sz**2)
         c = jnp.exp(exponent) * reflection * (inv_sy * inv_sz / (2.0 * math.pi * self.wind_speed))
+        taper = jnp.asarray(self.upwind_taper)
+        t = jnp.clip(downwind / jnp.where(taper > 0, taper, 1.0), 0.0, 1.0)
+        c = c * jnp.where(taper > 0, t * t * (3.0 - 2.0 * t), 1.0)
         return jnp.where(is_downwind, c, 0.0)
 
     def mean(self, params: SourceParams, xy: ArrayLike) -> Array:

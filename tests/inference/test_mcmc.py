@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from infomarl.inference import diagnostics
+from infomarl.inference import diagnostics, mcmc
 from infomarl.inference.belief import ParticleBelief
 from infomarl.inference.mcmc import nuts
 from infomarl.plumes import GaussianSensor, Scenario, SourceParams, SourcePrior
@@ -20,13 +20,38 @@ def linear_run():
     c = jnp.linspace(0.5, 2.0, 12)
     xy = jnp.stack([c, jnp.zeros_like(c)], -1)
     y = scenario.simulate(jax.random.key(0), SourceParams(5.0, 5.0, 1.0), xy)
-    belief, idata = nuts(jax.random.key(1), scenario, xy, y, num_samples=1000, num_warmup=500,
-                         num_chains=2)
-    return scenario, xy, y, belief, idata
+    result = nuts(jax.random.key(1), scenario, xy, y, num_samples=1000, num_warmup=500,
+                  num_chains=2)
+    belief, idata = result
+    return scenario, xy, y, belief, idata, result.diagnostics
+
+
+def test_nuts_reports_its_diagnostics(linear_run):
+    *_, idata, d = linear_run
+    # A 1-D Gaussian posterior (x, y flat in a box): no divergences, R-hat ~ 1.
+    assert d.ok and d.message == "" and d.num_divergent == 0
+    # Its R-hat is numpyro's split-R-hat; arviz's rank-normalized one agrees to 0.01 here.
+    az_rhat = diagnostics.rhat(idata)
+    for name in ("x", "y", "log_rate"):
+        assert abs(d.rhat[name] - az_rhat[name]) < 0.01
+
+
+@pytest.mark.slow
+def test_failing_diagnostics_are_stated_and_warned():
+    # A sharp-edged plume release (one detection 6 m downwind of the source): NUTS from the
+    # prior diverges on the edge and the plateau (measured ~30 % of transitions).
+    from infomarl.experiments.demo import default_scenario, lawnmower
+
+    scenario = default_scenario()
+    xy = jnp.asarray(lawnmower(300)[60:120], jnp.float32)
+    y = scenario.simulate(jax.random.key(11), SourceParams(30.0, 55.0, 0.5), xy)
+    with pytest.warns(mcmc.NutsDiagnosticsWarning, match="divergent"):
+        result = nuts(jax.random.key(2), scenario, xy, y, num_samples=100, num_warmup=100)
+    assert not result.diagnostics.ok and "divergent" in result.diagnostics.message
 
 
 def test_nuts_matches_conjugate_posterior(linear_run):
-    _, xy, y, belief, _ = linear_run
+    _, xy, y, belief, _, _ = linear_run
     c = np.asarray(xy[:, 0])
     precision = 1 / 4 + np.sum(c**2)
     mean = np.sum(c * np.asarray(y)) / precision
@@ -38,7 +63,7 @@ def test_nuts_matches_conjugate_posterior(linear_run):
 
 
 def test_arviz_summaries_work_on_nuts_and_beliefs(linear_run):
-    _, _, _, belief, idata = linear_run
+    _, _, _, belief, idata, _ = linear_run
     for data in (idata, belief):
         table = diagnostics.summary(data)
         assert {"x", "y", "log_rate"} <= set(table.index)

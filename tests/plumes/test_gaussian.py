@@ -318,3 +318,22 @@ def test_urban_must_be_bool():
 def test_xy_trailing_axis(shape):
     with pytest.raises(ValueError, match="`xy`"):
         GaussianPlume().concentration(SourceParams(0.0, 0.0, 0.0), jnp.zeros(shape))
+
+
+def test_upwind_taper_is_a_smooth_onset():
+    sharp = GaussianPlume(wind_speed=3.0, stability="C")
+    smooth = GaussianPlume(wind_speed=3.0, stability="C", upwind_taper=2.0)
+    src = SourceParams(0.0, 0.0, 0.0)
+    d = jnp.array([-1.0, 0.5, 1.0, 1.5, 2.0, 10.0])
+    xy = jnp.stack([d, jnp.zeros_like(d)], -1)
+    c0, c1 = sharp.concentration(src, xy), smooth.concentration(src, xy)
+    t = np.clip(np.asarray(d) / 2.0, 0, 1)
+    np.testing.assert_allclose(c1, c0 * t**2 * (3 - 2 * t), rtol=1e-6)
+    assert float(c1[0]) == 0.0 and float(c1[-1]) == float(c0[-1])
+    # The onset is continuous at d = 0 (the sharp plume jumps there) and differentiable.
+    eps = jnp.array([[1e-3, 0.0], [-1e-3, 0.0]])
+    assert float(smooth.concentration(src, eps)[0]) < 1e-5 * float(sharp.concentration(src, eps)[0])
+    g = jax.grad(lambda x: smooth.concentration(SourceParams(x, 0.0, 0.0), jnp.array([0.5, 0.0])))
+    assert np.isfinite(float(g(0.0))) and np.isfinite(float(g(0.5)))
+    with pytest.raises(ValueError, match="upwind_taper"):
+        GaussianPlume(upwind_taper=-1.0)
