@@ -41,6 +41,11 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("--particles", type=int, default=1024,
                      help="particles per agent (default 1024)")
     loc.add_argument("--communication", default="full", help="full (default), range or none")
+    loc.add_argument("--scenario", default="default",
+                     help="named scenario: default (100 m, dense plume) or sparse (500 m, "
+                          "narrow plume, most readings background)")
+    loc.add_argument("--message-loss", type=float, default=0.0,
+                     help="probability a message is lost (default 0)")
     loc.add_argument("--out", default="results", help="output folder (default results/)")
     loc.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
@@ -52,8 +57,14 @@ def build_parser() -> argparse.ArgumentParser:
         "train", help="train VM3-AC or its MASAC baseline on an env, over several seeds",
         description="Trains with a progress bar; writes OUT/checkpoint.{eqx,json} (resumable "
                     "state), OUT/policy.{eqx,json}, OUT/learning_curve.png and OUT/train.json.")
-    tr.add_argument("algorithm", choices=("vm3ac", "masac"), help="the learner")
-    tr.add_argument("--env", required=True, help=env_help)
+    tr.add_argument("algorithm", choices=("vm3ac", "masac", "hybrid"),
+                    help="the learner, or hybrid: the high-level decision layer over the "
+                         "information heuristic (HybridPlumeSearch), trained with --algo")
+    tr.add_argument("--env", default=None, help=env_help + " (not with hybrid)")
+    tr.add_argument("--algo", default="vm3ac", help="hybrid only: vm3ac (default) or masac")
+    tr.add_argument("--task-kwargs", default="{}", metavar="JSON",
+                    help="hybrid only: HybridTask fields, a JSON object (e.g. "
+                         "'{\"num_agents\": 3, \"scenario\": \"default\"}')")
     tr.add_argument("--env-kwargs", default="{}", metavar="JSON",
                     help="constructor arguments of the env, a JSON object")
     tr.add_argument("--steps", type=int, default=10_000,
@@ -73,8 +84,11 @@ def build_parser() -> argparse.ArgumentParser:
         "evaluate", help="evaluate a trained policy with decentralized execution",
         description="Runs every seed's policy for EPISODES episodes; prints and writes "
                     "OUT/evaluation.json (mean per-agent return with a 95%% interval).")
-    ev.add_argument("checkpoint", help="a train OUT folder, or its policy.json")
-    ev.add_argument("--env", required=True, help=env_help)
+    ev.add_argument("checkpoint", help="a train OUT folder, or its policy.json; or the word "
+                                       "hybrid followed by a `train hybrid` OUT folder")
+    ev.add_argument("hybrid_checkpoint", nargs="?", default=None, metavar="CHECKPOINT",
+                    help=argparse.SUPPRESS)
+    ev.add_argument("--env", default=None, help=env_help + " (not with hybrid)")
     ev.add_argument("--env-kwargs", default="{}", metavar="JSON",
                     help="constructor arguments of the env, a JSON object")
     ev.add_argument("--episodes", type=int, default=100, help="episodes per seed (default 100)")
@@ -126,6 +140,56 @@ def _positive(parser, name, value):
         parser.error(f"{name} must be a positive integer, got {value}")
 
 
+def _train_hybrid(parser, args) -> int:
+    from infomarl.experiments.hybrid import ALGOS, HybridTask, run_train_hybrid
+
+    if args.algo not in ALGOS:
+        parser.error(f"--algo must be one of {ALGOS}, got {args.algo!r}")
+    if args.env is not None:
+        parser.error("--env is not used by `train hybrid` (the env is HybridPlumeSearch; "
+                     "set it with --task-kwargs)")
+    try:
+        task = HybridTask.from_dict(_json_object(parser, "--task-kwargs", args.task_kwargs))
+        summary = run_train_hybrid(
+            args.algo, out=args.out, steps=args.steps, seeds=args.seeds, seed=args.seed,
+            task=task, learner=_json_object(parser, "--learner-kwargs", args.learner_kwargs),
+            resume=args.resume, checkpoint_every=args.checkpoint_every,
+            progress=not args.no_progress)
+    except (ValueError, TypeError, ImportError) as err:
+        parser.error(str(err))
+    finals = ", ".join("-" if f is None else f"{f:.3f}"
+                       for f in summary["final_mean_return_per_seed"])
+    print(f"hybrid ({args.algo}): {summary['env_steps_per_seed']} decisions per seed, final "
+          f"mean per-agent return per seed [{finals}], {summary['seconds']:.1f} s")
+    print(f"wrote {summary['figure']} and {summary['checkpoint']}")
+    return 0
+
+
+def _evaluate_hybrid(parser, args) -> int:
+    from pathlib import Path
+
+    if args.hybrid_checkpoint is None:
+        parser.error("`evaluate hybrid` needs the CHECKPOINT of a `train hybrid` run")
+    if args.env is not None:
+        parser.error("--env is not used by `evaluate hybrid` (the task is in the checkpoint)")
+    if not Path(args.hybrid_checkpoint).exists():
+        parser.error(f"no checkpoint at {args.hybrid_checkpoint!r}")
+    if args.mode not in ("zero", "best"):
+        parser.error(f"`evaluate hybrid` runs the learned policy deterministically with z = 0 "
+                     f"(--mode zero) or z* (--mode best), got --mode {args.mode!r}")
+    from infomarl.experiments.hybrid import run_evaluate_hybrid
+
+    try:
+        summary = run_evaluate_hybrid(args.hybrid_checkpoint, episodes=args.episodes,
+                                      out=args.out, seed=args.seed,
+                                      z=args.mode)
+    except (ValueError, TypeError, ImportError) as err:
+        parser.error(str(err))
+    print(summary["table"])
+    print(f"wrote {Path(args.out) / 'hybrid_eval.json'} and {summary['figure']}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``infomarl`` console script; returns the exit status."""
     parser = build_parser()
@@ -165,20 +229,29 @@ def main(argv: list[str] | None = None) -> int:
         if args.communication not in COMMUNICATION_MODES:
             parser.error(f"--communication must be one of {COMMUNICATION_MODES}, got "
                          f"{args.communication!r}")
+        from infomarl.plumes.scenarios import SCENARIOS
+
+        if args.scenario not in SCENARIOS:
+            parser.error(f"--scenario must be one of {tuple(SCENARIOS)}, got {args.scenario!r}")
+        if not 0.0 <= args.message_loss <= 1.0:
+            parser.error(f"--message-loss must be a probability, got {args.message_loss}")
         from pathlib import Path
 
         if Path(args.out).exists() and not Path(args.out).is_dir():
             parser.error(f"--out {args.out!r} is an existing file, not a directory")
         summary = run_localize(LocalizeConfig(
             num_agents=args.agents, num_steps=args.steps, policies=policies, seed=args.seed,
-            num_particles=args.particles, communication=args.communication, out=args.out,
+            num_particles=args.particles, communication=args.communication,
+            scenario=args.scenario, message_loss=args.message_loss, out=args.out,
             progress=not args.no_progress))
-        print(f"{'policy':>8} {'info gain':>10} {'error m':>8} {'steps<5m':>9} {'dist m':>8}")
+        print(f"{'policy':>8} {'info gain':>10} {'error m':>8} {'steps<5m':>9} {'dist m':>8} "
+              f"{'messages':>9} {'in plume':>9}")
         for name, s in summary["policies"].items():
             steps = s["steps_to_error_below_5m"]
             print(f"{name:>8} {s['cumulative_information_gain_nats']:10.2f} "
                   f"{s['final_estimate_error_m']:8.2f} {str(steps):>9} "
-                  f"{s['distance_travelled_m']:8.1f}")
+                  f"{s['distance_travelled_m']:8.1f} {s['messages']:9d} "
+                  f"{s['fraction_above_background']:9.1%}")
         if "info_over_random_information_gain" in summary:
             print(f"information gain, info / random: "
                   f"{summary['info_over_random_information_gain']:.2f}x")
@@ -191,6 +264,10 @@ def main(argv: list[str] | None = None) -> int:
 
         if Path(args.out).exists() and not Path(args.out).is_dir():
             parser.error(f"--out {args.out!r} is an existing file, not a directory")
+        if args.algorithm == "hybrid":
+            return _train_hybrid(parser, args)
+        if args.env is None:
+            parser.error("--env is required (except for `train hybrid`)")
         from infomarl.experiments.train import TrainRunConfig, run_train
 
         run = TrainRunConfig(
@@ -213,6 +290,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "evaluate":
         _positive(parser, "--episodes", args.episodes)
+        if args.checkpoint == "hybrid":
+            return _evaluate_hybrid(parser, args)
+        if args.hybrid_checkpoint is not None:
+            parser.error(f"unexpected argument {args.hybrid_checkpoint!r}")
+        if args.env is None:
+            parser.error("--env is required (except for `evaluate hybrid`)")
         from infomarl.experiments.train import run_evaluate
 
         try:

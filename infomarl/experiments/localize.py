@@ -185,9 +185,11 @@ def density_at(xy: np.ndarray, weights: np.ndarray, point: np.ndarray) -> float:
 def summarize(run: dict, threshold_m: float = 5.0, source: SourceParams | None = None) -> dict:
     """Per-policy figures of a run (team = sum or mean over agents, as named).
 
-    With ``source``, also the final posterior entropy (nats, k-NN estimate of each agent's
-    3-D belief, mean over agents) and the posterior density at the true source position
-    (per m^2, kernel estimate, mean over agents).
+    With ``source``, also the final posterior entropy (nats, the Gaussian entropy of each
+    agent's 3-D belief covariance — a volume measure that stays finite for the concentrated,
+    resampled particle sets of a long run, where a k-NN estimate meets duplicates — mean over
+    agents) and the posterior density at the true source position (per m^2, kernel
+    estimate, mean over agents).
     """
     from infomarl.inference.information import entropy
 
@@ -211,7 +213,7 @@ def summarize(run: dict, threshold_m: float = 5.0, source: SourceParams | None =
         ents, dens = [], []
         for a in range(num):
             b = jax.tree.map(lambda v, a=a: v[a], beliefs)
-            ents.append(float(entropy(b)))
+            ents.append(float(entropy(b, "gaussian")))
             dens.append(density_at(np.asarray(b.array())[:, :2], np.asarray(b.weights()),
                                    np.array([float(source.x), float(source.y)])))
         out["final_entropy_nats"] = float(np.mean(ents))

@@ -1,0 +1,109 @@
+"""`infomarl train hybrid` / `evaluate hybrid`: a tiny run end to end, learning, bad input."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from infomarl.cli import main
+from infomarl.experiments.hybrid import (
+    FIXED_POLICIES,
+    HybridTask,
+    episode_metrics,
+    fixed_policy,
+    hybrid_learner_config,
+    make_hybrid_env,
+)
+from infomarl.policies import vm3ac
+from infomarl.policies.hybrid import COMMUNICATE, FOLLOW, HOLD
+
+TINY_TASK = {"num_agents": 2, "num_particles": 32, "max_steps": 10, "macro_steps": 5}
+TINY_LEARNER = {"num_envs": 2, "batch_size": 8, "learning_starts": 8, "hidden": [8]}
+
+
+def test_fixed_policies_and_episode_metrics():
+    obs = jnp.zeros((3, 12))
+    decide = {p: fixed_policy(p) for p in FIXED_POLICIES}
+    np.testing.assert_array_equal(decide["heuristic+communicate"](jax.random.key(0), obs),
+                                  [COMMUNICATE] * 3)
+    np.testing.assert_array_equal(decide["heuristic alone"](jax.random.key(0), obs),
+                                  [FOLLOW] * 3)
+    np.testing.assert_array_equal(decide["hold"](jax.random.key(0), obs), [HOLD] * 3)
+    draws = jax.vmap(lambda k: decide["random"](k, obs))(jax.random.split(jax.random.key(1),
+                                                                           400))
+    assert set(np.unique(draws).tolist()) == {0, 1, 2, 3}
+    # Team-mean error 12, 6, 4 m over three steps: localized (< 5 m) at step 3.
+    out = {"error": np.array([[12.0, 12.0], [6.0, 6.0], [3.0, 5.0]]),
+           "decisions": np.array([[0, 2]]), "energy": np.array([1.0, 2.0]),
+           "exposure": np.array([0.5, 0.0]), "messages": np.array([4, 0])}
+    m = episode_metrics(out)
+    assert m["final_error"] == 4.0 and m["steps_to_localize"] == 3.0
+    assert (m["energy"], m["exposure"], m["messages"]) == (3.0, 0.5, 4.0)
+    assert m["decision_frequency"]["follow"] == 0.5
+    with pytest.raises(ValueError, match="fixed policy"):
+        fixed_policy("teleport")
+
+
+@pytest.mark.slow
+def test_train_then_evaluate_hybrid_on_the_command_line(tmp_path, capfd):
+    out = tmp_path / "run"
+    assert main(["train", "hybrid", "--algo", "masac", "--steps", "16", "--seeds", "1",
+                 "--task-kwargs", json.dumps(TINY_TASK), "--learner-kwargs",
+                 json.dumps(TINY_LEARNER), "--out", str(out), "--no-progress"]) == 0
+    assert (out / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
+    assert json.loads((out / "hybrid_task.json").read_text())["num_agents"] == 2
+    ev = tmp_path / "ev"
+    assert main(["evaluate", "hybrid", str(out), "--episodes", "2", "--out", str(ev)]) == 0
+    summary = json.loads((ev / "hybrid_eval.json").read_text())
+    for scenario in ("default", "sparse"):
+        res = summary["results"][scenario]
+        assert set(res) == {"learned (masac)", *FIXED_POLICIES}
+        for r in res.values():
+            assert {"final_error", "steps_to_localize", "energy", "messages",
+                    "exposure"} <= set(r)
+        assert res["hold"]["messages"]["mean"] == 0.0
+        assert res["heuristic+communicate"]["messages"]["mean"] > 0
+    assert (ev / "hybrid_eval.png").read_bytes()[:4] == b"\x89PNG"
+    assert "| heuristic alone |" in capfd.readouterr().out
+    # A checkpoint of another env is refused with a clear message.
+    other = tmp_path / "matrix"
+    assert main(["train", "masac", "--env", "matrix:climbing", "--steps", "8", "--seeds", "1",
+                 "--learner-kwargs", json.dumps({"num_envs": 1, "batch_size": 4,
+                                                 "learning_starts": 4, "hidden": [4]}),
+                 "--out", str(other), "--no-progress"]) == 0
+    with pytest.raises(SystemExit) as exc:
+        main(["evaluate", "hybrid", str(other), "--out", str(tmp_path / "x")])
+    assert exc.value.code == 2
+    assert "hybrid" in capfd.readouterr().err
+
+
+@pytest.mark.slow
+def test_short_training_improves_the_return():
+    # MASAC on the tiny hybrid task, 4 seeds vmapped; the mean return of the last chunks
+    # beats the first chunk's (uniform random decisions during learning_starts).
+    env = make_hybrid_env(HybridTask(**TINY_TASK))
+    cfg = hybrid_learner_config("masac", env, 960, {"num_envs": 4, "batch_size": 32,
+                                                    "learning_starts": 64, "hidden": [32]})
+    train = jax.jit(jax.vmap(vm3ac.make_train(cfg, env)))
+    _, metrics = train(jax.random.split(jax.random.key(0), 4))
+    ret = np.asarray(metrics["mean_return"])  # [seeds, chunks]
+    first, last = np.nanmean(ret[:, 0]), np.nanmean(ret[:, -3:])
+    assert last > first, (first, last)
+
+
+@pytest.mark.parametrize("argv", [
+    ["train", "hybrid", "--algo", "dqn"],
+    ["train", "hybrid", "--env", "matrix:climbing"],
+    ["train", "hybrid", "--task-kwargs", '{"scenario": "dense"}'],
+    ["train", "hybrid", "--task-kwargs", '{"reward": {"energy": -1}}'],
+    ["train", "hybrid", "--task-kwargs", '{"macro_steps": 0}'],
+    ["train", "vm3ac"],
+    ["evaluate", "hybrid"],
+    ["evaluate", "hybrid", "/nonexistent/run"],
+])
+def test_bad_hybrid_arguments(argv, tmp_path):
+    with pytest.raises(SystemExit) as exc:
+        main([*argv, "--out", str(tmp_path / "o")])
+    assert exc.value.code == 2
