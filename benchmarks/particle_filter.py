@@ -199,9 +199,97 @@ def memory(figures):
     figures["peak_rss_target_MB"] = 2048
 
 
-def main(parts=("ibis", "kernels", "memory")) -> None:
+def no_nan(figures, cases_per_sensor=2500, n=64, num_updates=3):
+    """The no-NaN property over ``4 x cases_per_sensor`` random cases (all four sensors,
+    extreme plume parameters, measurement values and positions on/around the source);
+    reports the number of cases with a non-finite belief, log-evidence or information gain."""
+    from infomarl.plumes import (
+        GaussianPlume,
+        GaussianSensor,
+        LogNormalSensor,
+        PoissonSensor,
+        Scenario,
+        SourcePrior,
+        ThresholdSensor,
+    )
+
+    sensors = {
+        "gaussian": (GaussianSensor(sigma=1e-3, relative=0.1), (-1e6, 0.0, 1e-30, 1e6)),
+        "lognormal": (LogNormalSensor(sigma=0.3, floor=1e-6), (1e-30, 1e-6, 1.0, 1e30)),
+        "poisson": (PoissonSensor(dt=1.0, background=0.0), (0.0, 1.0, 1e6)),
+        "threshold": (ThresholdSensor(threshold=1e-3, false_alarm=0.0, miss=0.0), (0.0, 1.0)),
+    }
+    rng = np.random.default_rng(0)
+    step = pf.build_kernel().step
+    failures, total = {}, 0
+    for name, (sensor, extremes) in sensors.items():
+        c = cases_per_sensor
+        f32 = lambda a: jnp.asarray(a, jnp.float32)
+        plume = GaussianPlume(
+            wind_speed=f32(10 ** rng.uniform(-1.5, 1.7, c)),
+            wind_direction=f32(rng.uniform(-np.pi, np.pi, c)), stability="C",
+            release_height=f32(rng.choice([0.0, 2.0, 30.0], c)),
+            sensor_height=f32(rng.choice([0.0, 1.5], c)),
+            min_distance=f32(rng.choice([1e-3, 1.0], c)),
+            upwind_taper=f32(rng.choice([0.0, 0.5], c)))
+        mean = f32(rng.choice([-20.0, 0.0, 20.0], c))
+
+        def one(key, plume, mean, offset, ys, sensor=sensor):
+            sc = Scenario(plume, sensor, SourcePrior(((0.0, 100.0), (0.0, 100.0)), 0.0, 1.0))
+            state = pf.init(key, sc, n, num_updates)
+            particles = state.belief.particles._replace(
+                log_rate=state.belief.particles.log_rate + mean)
+            state = state._replace(belief=state.belief.__class__(particles,
+                                                                 state.belief.log_weights))
+            xy = jnp.stack([particles.x[0], particles.y[0]]) + offset
+            ok = jnp.array(True)
+            for t in range(num_updates):
+                state, info = step(jax.random.fold_in(key, t), state, sc, xy, ys[t])
+                lw = state.belief.log_weights
+                ok &= (~jnp.any(jnp.isnan(lw)) & jnp.any(jnp.isfinite(lw))
+                       & jnp.all(jnp.isfinite(state.belief.array()))
+                       & jnp.isfinite(state.log_evidence) & jnp.isfinite(info.ess)
+                       & jnp.isfinite(info.information_gain))
+            return ok
+
+        offsets = f32(rng.choice([0.0, 1e-4, -1e-4, 0.5, 1.0, 300.0], (c, 2)))
+        ys = f32(rng.choice(extremes, (c, num_updates)))
+        keys = jax.random.split(jax.random.key(7), c)
+        ok = jax.jit(jax.vmap(one))(keys, plume, mean, offsets, ys)
+        failures[name] = int(c - np.asarray(ok).sum())
+        total += c
+    figures["nonan_cases"] = total
+    figures["nonan_failures"] = failures
+
+
+def sbc(figures, num_releases=100, num_steps=1000, num_particles=256):
+    """Simulation-based calibration over long clustered runs (see tests/inference/
+    test_calibration.py): KS p-values of the PIT per parameter, and the 90 % central
+    credible intervals' coverage of the true source."""
+    from scipy import stats
+
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
+    from tests.inference.test_calibration import clustered_scenario, sbc_pit
+
+    pit, _ = sbc_pit(jax.random.key(0), clustered_scenario(), num_releases, num_steps,
+                     num_particles)
+    figures["sbc_releases"], figures["sbc_steps"] = num_releases, num_steps
+    figures["sbc_ks_p"] = {k: float(stats.kstest(pit[:, j], "uniform").pvalue)
+                           for j, k in enumerate(("x", "y", "log_rate"))}
+    figures["sbc_coverage_90"] = {k: float(np.mean((pit[:, j] > 0.05) & (pit[:, j] < 0.95)))
+                                  for j, k in enumerate(("x", "y", "log_rate"))}
+
+
+def main(parts=("ibis", "kernels", "memory", "nonan")) -> None:
     scenario = default_scenario()
     figures = {}
+    if "nonan" in parts:
+        no_nan(figures)
+    if "sbc" in parts:
+        sbc(figures)
+    if not {"ibis", "kernels"} & set(parts):
+        emit("particle_filter", figures)
+        return
     per_eval = ibis_comparable(scenario, figures)
     if "kernels" in parts:
         kernels(scenario, figures, per_eval)
@@ -213,4 +301,4 @@ def main(parts=("ibis", "kernels", "memory")) -> None:
 
 
 if __name__ == "__main__":
-    main(tuple(sys.argv[1:]) or ("ibis", "kernels", "memory"))
+    main(tuple(sys.argv[1:]) or ("ibis", "kernels", "memory", "nonan"))
