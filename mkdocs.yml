@@ -84,6 +84,7 @@ nav:
   - API reference:
       - reference/index.md
       - infomarl.plumes: reference/plumes.md
+      - infomarl.plumes.scenarios: reference/plumes.scenarios.md
       - infomarl.inference: reference/inference.md
       - infomarl.inference.particle_filter: reference/inference.particle_filter.md
       - infomarl.inference.mcmc: reference/inference.mcmc.md
@@ -92,6 +93,10 @@ nav:
       - infomarl.inference.diagnostics: reference/inference.diagnostics.md
       - infomarl.inference.grid: reference/inference.grid.md
       - infomarl.envs: reference/envs.md
+      - infomarl.envs.plume_search: reference/envs.plume_search.md
       - infomarl.policies: reference/policies.md
+      - infomarl.policies.heuristics: reference/policies.heuristics.md
+      - infomarl.policies.hybrid: reference/policies.hybrid.md
       - infomarl.policies.vm3ac: reference/policies.vm3ac.md
       - infomarl.experiments: reference/experiments.md
+      - infomarl.experiments.hybrid: reference/experiments.hybrid.md

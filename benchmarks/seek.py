@@ -29,7 +29,7 @@ from benchmarks._common import emit
 from infomarl.envs.source_seeking import SourceSeeking
 from infomarl.experiments.seek import _init, make_advance, run_episodes, summarize
 from infomarl.inference.grid import HitModel
-from infomarl.policies.infotaxis import make_seeking_policy
+from infomarl.policies.seeking import make_seeking_policy
 
 OTTO = {"infotaxis": (11.7, 0.7), "space_aware_infotaxis": (11.3, 0.7)}
 OTTO_MS_PER_STEP = (13.0, 30.0)

@@ -7,7 +7,7 @@ import sys
 
 from infomarl import __version__
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "configure_runtime", "compilation_cache_dir", "CACHE_ENV"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -190,10 +190,49 @@ def _evaluate_hybrid(parser, args) -> int:
     return 0
 
 
+#: Environment variable naming the persistent compilation cache folder; ``off`` disables it.
+CACHE_ENV = "INFOMARL_COMPILATION_CACHE"
+
+
+def compilation_cache_dir() -> str | None:
+    """The JAX persistent compilation cache folder the CLI uses: ``$INFOMARL_COMPILATION_CACHE``
+    if set (``off``, ``0`` or empty: no cache), else ``$XDG_CACHE_HOME/infomarl/jax`` (default
+    ``~/.cache/infomarl/jax``)."""
+    import os
+    from pathlib import Path
+
+    value = os.environ.get(CACHE_ENV)
+    if value is not None:
+        return None if value.strip().lower() in ("", "0", "off", "false", "no") else value
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return str(Path(base) / "infomarl" / "jax")
+
+
+def configure_runtime() -> str | None:
+    """What the CLI does before any work: turn on JAX's persistent compilation cache (so a
+    second run with the same settings compiles nothing it already compiled) and keep
+    third-party warnings (deprecations in dependencies) away from the user. Returns the
+    cache folder, or ``None``."""
+    import warnings
+
+    import jax
+
+    for category in (DeprecationWarning, FutureWarning, PendingDeprecationWarning):
+        warnings.filterwarnings("ignore", category=category)
+    warnings.filterwarnings("ignore", message=".*IProgress not found.*")
+    cache = compilation_cache_dir()
+    if cache is not None:
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return cache
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``infomarl`` console script; returns the exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    configure_runtime()
     if args.command is None:
         parser.print_help()
         return 0
@@ -320,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
         for name in ("--episodes", "--agents", "--max-steps", "--batch"):
             _positive(parser, name, getattr(args, name.strip("-").replace("-", "_")))
         from infomarl.experiments.seek import SeekConfig, run_seek
-        from infomarl.policies.infotaxis import SEEKING_POLICIES
+        from infomarl.policies.seeking import SEEKING_POLICIES
 
         policies = SEEKING_POLICIES if args.policy == "all" else tuple(
             p.strip() for p in args.policy.split(","))

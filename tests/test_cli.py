@@ -80,3 +80,22 @@ def test_bad_train_and_evaluate_arguments(argv, tmp_path):
     with pytest.raises(SystemExit) as exc:
         main([*argv, "--out", str(tmp_path)] if argv[0] == "train" else argv)
     assert exc.value.code == 2
+
+
+def test_the_cli_configures_a_persistent_compilation_cache(tmp_path, monkeypatch):
+    import jax
+
+    from infomarl.cli import compilation_cache_dir, configure_runtime
+
+    monkeypatch.setenv("INFOMARL_COMPILATION_CACHE", "off")
+    assert compilation_cache_dir() is None
+    monkeypatch.delenv("INFOMARL_COMPILATION_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert compilation_cache_dir() == str(tmp_path / "infomarl" / "jax")
+    monkeypatch.setenv("INFOMARL_COMPILATION_CACHE", str(tmp_path / "c"))
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        assert configure_runtime() == str(tmp_path / "c")
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)

@@ -2,10 +2,10 @@
 
 from infomarl.envs.base import Box, Discrete, MultiAgentEnv
 from infomarl.envs.matrix_game import MatrixGame
-from infomarl.envs.plume_search import MOVES, PlumeSearch, PlumeSearchState
+from infomarl.envs.plume_search import MOVES, AgentView, PlumeSearch, PlumeSearchState
 from infomarl.envs.source_seeking import SeekingState, SeekingView, SourceSeeking
 from infomarl.envs.spec import EnvSpec, env_spec, vectorize
 
-__all__ = ["MultiAgentEnv", "Box", "Discrete", "PlumeSearch", "PlumeSearchState", "MOVES",
-           "MatrixGame", "SourceSeeking", "SeekingState", "SeekingView", "EnvSpec", "env_spec",
-           "vectorize"]
+__all__ = ["MultiAgentEnv", "Box", "Discrete", "PlumeSearch", "PlumeSearchState", "AgentView",
+           "MOVES", "MatrixGame", "SourceSeeking", "SeekingState", "SeekingView", "EnvSpec",
+           "env_spec", "vectorize"]

@@ -17,7 +17,7 @@ from tqdm import tqdm
 from infomarl._validation import check_positive_int
 from infomarl.envs.source_seeking import SeekingState, SourceSeeking
 from infomarl.inference.grid import HitModel
-from infomarl.policies.infotaxis import (
+from infomarl.policies.seeking import (
     SEEKING_POLICIES,
     SeekingHeuristic,
     announcement_messages,
@@ -157,7 +157,7 @@ def run_episodes(key: PRNGKey, env: SourceSeeking, policy: SeekingHeuristic,
     Args:
         key: PRNG key.
         env: the ``SourceSeeking`` env.
-        policy: a :class:`~infomarl.policies.infotaxis.SeekingHeuristic`.
+        policy: a :class:`~infomarl.policies.seeking.SeekingHeuristic`.
         num_episodes: episodes to run.
         batch: parallel slots (at most ``num_episodes``).
         chunk: steps per jitted call.

@@ -3,6 +3,7 @@
 from infomarl.plumes.base import AbstractPlume, AbstractSensor
 from infomarl.plumes.gaussian import GaussianPlume
 from infomarl.plumes.isotropic import IsotropicPlume
+from infomarl.plumes.scenarios import NamedScenario, get_scenario
 from infomarl.plumes.sensors import GaussianSensor, LogNormalSensor, PoissonSensor, ThresholdSensor
 from infomarl.plumes.source import PARAM_NAMES, Scenario, SourceParams, SourcePrior
 
@@ -19,4 +20,6 @@ __all__ = [
     "Scenario",
     "SourceParams",
     "SourcePrior",
+    "NamedScenario",
+    "get_scenario",
 ]

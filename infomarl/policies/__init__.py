@@ -1,12 +1,17 @@
-"""Decision layers: information-driven motion heuristics and the VM3-AC / MASAC learner."""
+"""Decision layers: information-driven motion heuristics, source-seeking heuristics
+(infotaxis), the VM3-AC / MASAC learner and the hybrid decision layer."""
 
 from infomarl.policies.heuristics import (
     Heuristic,
+    Plan,
     cost_weight_motion,
     info_gain_motion,
+    per_agent,
+    planner,
     random_motion,
 )
-from infomarl.policies.infotaxis import (
+from infomarl.policies.hybrid import HybridPlumeSearch, HybridRewardConfig
+from infomarl.policies.seeking import (
     SeekingHeuristic,
     greedy,
     infotaxis,
@@ -24,7 +29,8 @@ from infomarl.policies.vm3ac import (
     shared_latent,
 )
 
-__all__ = ["Heuristic", "info_gain_motion", "cost_weight_motion", "random_motion",
+__all__ = ["Heuristic", "Plan", "planner", "per_agent", "HybridPlumeSearch",
+           "HybridRewardConfig", "info_gain_motion", "cost_weight_motion", "random_motion",
            "VM3ACConfig", "masac_config", "make_train", "make_trainer", "act", "shared_latent",
            "evaluate", "SeekingHeuristic", "infotaxis", "space_aware_infotaxis", "greedy",
            "mean_distance", "random_walk"]

@@ -18,7 +18,7 @@ from infomarl.experiments.seek import (
     summarize,
 )
 from infomarl.inference.grid import HitModel
-from infomarl.policies.infotaxis import make_seeking_policy
+from infomarl.policies.seeking import make_seeking_policy
 
 # OTTO's own code, 200 episodes on 2-D, lambda_over_dx = 1, R_dt = 2 (grid 19, H = 4): mean
 # arrival time and its standard error (the reference figures).

@@ -11,8 +11,8 @@ import pytest
 from infomarl.envs.source_seeking import SourceSeeking, grid_moves
 from infomarl.inference.grid import GridBelief, HitModel
 
-# ``infomarl.policies.infotaxis`` the attribute is the re-exported function; the module:
-it = importlib.import_module("infomarl.policies.infotaxis")
+# ``infomarl.policies.seeking`` the attribute is the re-exported function; the module:
+it = importlib.import_module("infomarl.policies.seeking")
 
 
 @pytest.fixture(scope="module")
