@@ -42,6 +42,8 @@ class VM3ACConfig:
             ``updates_per_step / num_envs``).
         actor_every: the actors and q learn on every ``actor_every``-th update (the critic on
             every one: a critic faster than the actor).
+        q_steps: variational-q updates per actor update (a q that lags the actors lets
+            ``E log q`` pull them to deterministic actions, where the MI bound is stuck at 0).
         buffer_size: replay capacity (transitions; FIFO).
         batch_size: transitions per gradient update.
         learning_starts: transitions collected with uniform random actions before learning.
@@ -83,6 +85,7 @@ class VM3ACConfig:
     steps_per_chunk: int = 100
     updates_per_step: int = 1
     actor_every: int = 1
+    q_steps: int = 1
     buffer_size: int = 100_000
     batch_size: int = 256
     learning_starts: int = 1_000
@@ -109,7 +112,7 @@ class VM3ACConfig:
 
     def __post_init__(self):
         for name in ("total_steps", "num_envs", "steps_per_chunk", "updates_per_step",
-                     "actor_every", "buffer_size", "batch_size", "mixture_size"):
+                     "actor_every", "q_steps", "buffer_size", "batch_size", "mixture_size"):
             _int(name, getattr(self, name), 1)
         for name in ("learning_starts", "latent_dim"):
             _int(name, getattr(self, name), 0)

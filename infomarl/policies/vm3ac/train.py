@@ -322,7 +322,10 @@ class _Updater:
             policy, a_opt, a_loss, ent = self.actor_step(key_actor, params, opt.actor, batch,
                                                          beta)
             if c.use_mi:
-                qnets, q_opt, q_loss = self.q_step(key_q, params, opt.q, batch)
+                q_opt, qnets = opt.q, params.qnets
+                for k in jax.random.split(key_q, c.q_steps):  # q refit faster than the actor
+                    qnets, q_opt, q_loss = self.q_step(
+                        k, eqx.tree_at(lambda p: p.qnets, params, qnets), q_opt, batch)
             else:
                 qnets, q_opt, q_loss = params.qnets, opt.q, jnp.zeros(())
             if c.learn_alpha:
