@@ -1,11 +1,19 @@
 """The position paper's claim, measured: information vs cost-only vs random motion.
 
-Runs every policy on the same >= 20 releases (seeds), 5 agents x 300 steps, and reports the
-median and a 95 % interval (2.5-97.5 percentiles over seeds) of the team's cumulative
-information gain and of the steps until the mean estimate error is under 5 m (runs that
-never get there count as ``steps + 1``), and the ratios of the medians. Also: environment
-throughput with and without inference, against mpe2's ``simple_spread`` when installed, and
-the default localize run's compile/run split. Prints one JSON line.
+For each named scenario (``default``, ``sparse``) and communication mode (``full``,
+``range``, ``none``), runs every policy on the same releases (seeds; 5 agents), and reports
+the median and a 95 % interval (2.5-97.5 percentiles over seeds) of: the team's cumulative
+information gain; the mean per-step gain over the last 100 steps; the final posterior
+entropy (Gaussian, nats); the posterior density at the true source (per m^2); the steps
+until the mean estimate error is under 5 m (runs that never get there count as
+``steps + 1``); the final error; the fraction of readings above background; messages sent.
+Per-seed info/random ratios of the gains, of the posterior volumes ``exp(H_random -
+H_info)`` and of the densities at the source come with their intervals. Budgets from the
+environment: ``INFOMARL_BENCH_SEEDS`` (20), ``INFOMARL_BENCH_STEPS`` (300),
+``INFOMARL_BENCH_PARTICLES`` (1024), ``INFOMARL_BENCH_SCENARIOS`` (default,sparse),
+``INFOMARL_BENCH_COMMS`` (full,range,none); ``INFOMARL_BENCH_THROUGHPUT=1`` adds environment
+throughput with and without inference, against mpe2's ``simple_spread``. Prints one JSON
+line.
 """
 
 from __future__ import annotations
@@ -20,18 +28,25 @@ from tqdm.auto import tqdm
 
 from benchmarks._common import emit
 from infomarl.envs import PlumeSearch
-from infomarl.experiments.demo import default_scenario
 from infomarl.experiments.localize import (
     POLICIES,
     make_advance,
+    make_env,
     make_policy,
     run_policy,
     sample_release,
     summarize,
 )
+from infomarl.plumes.scenarios import default_scenario, get_scenario
 
 NUM_SEEDS = int(os.environ.get("INFOMARL_BENCH_SEEDS", "20"))
-NUM_STEPS = 300
+NUM_STEPS = int(os.environ.get("INFOMARL_BENCH_STEPS", "300"))
+NUM_PARTICLES = int(os.environ.get("INFOMARL_BENCH_PARTICLES", "1024"))
+SCENARIO_NAMES = tuple(os.environ.get("INFOMARL_BENCH_SCENARIOS", "default,sparse").split(","))
+COMMS = tuple(os.environ.get("INFOMARL_BENCH_COMMS", "full,range,none").split(","))
+MEASURES = ("cumulative_information_gain_nats", "mean_step_information_gain_last100_nats",
+            "final_entropy_nats", "density_at_source_per_m2", "steps_to_error_below_5m",
+            "final_estimate_error_m", "fraction_above_background", "messages")
 
 
 def _interval(values) -> dict:
@@ -83,52 +98,62 @@ def _mpe2_throughput(steps=2000):
     return steps / (time.perf_counter() - start)
 
 
-def main() -> None:
-    scenario = default_scenario()
-    env = PlumeSearch(scenario, 5, NUM_STEPS, num_particles=1024)
-    figures = {"num_seeds": NUM_SEEDS, "steps": NUM_STEPS, "agents": 5, "particles": 1024}
-    results = {p: {"gain": [], "steps": [], "error": []} for p in POLICIES}
-    timing = {}
-    with tqdm(total=NUM_SEEDS * len(POLICIES), desc="localize benchmark", unit="run") as bar:
-        for p in POLICIES:
-            policy = make_policy(p)
-            advance = make_advance(env, policy, 25)
-            for seed in range(NUM_SEEDS):
-                key_src, key_run = jax.random.split(jax.random.key(seed))
-                run = run_policy(key_run, env, policy, sample_release(key_src, scenario),
-                                 NUM_STEPS, 25, advance=advance)
-                s = summarize(run)
-                results[p]["gain"].append(s["cumulative_information_gain_nats"])
-                steps = s["steps_to_error_below_5m"]
-                results[p]["steps"].append(NUM_STEPS + 1 if steps is None else steps)
-                results[p]["error"].append(s["final_estimate_error_m"])
-                if seed == 0:
-                    timing[p] = {"compile_s": s["compile_s"], "run_s": s["run_s"]}
-                bar.update(1)
-    for p, r in results.items():
-        figures[p] = {"cumulative_information_gain_nats": _interval(r["gain"]),
-                      "steps_to_5m": _interval(r["steps"]),
-                      "final_error_m": _interval(r["error"]),
-                      "never_within_5m": int(sum(s > NUM_STEPS for s in r["steps"]))}
-    med = lambda p, k: figures[p][k]["median"]
-    figures["ratio_info_over_random_gain"] = (med("info", "cumulative_information_gain_nats")
-                                              / med("random", "cumulative_information_gain_nats"))
-    figures["ratio_info_over_cost_gain"] = (med("info", "cumulative_information_gain_nats")
-                                            / med("cost", "cumulative_information_gain_nats"))
-    figures["ratio_random_over_info_steps_to_5m"] = (med("random", "steps_to_5m")
-                                                     / med("info", "steps_to_5m"))
-    gain_ratio = np.asarray(results["info"]["gain"]) / np.asarray(results["random"]["gain"])
-    figures["per_seed_gain_ratio_info_over_random"] = _interval(gain_ratio)
-    figures["localize_seed0_timing_s"] = timing
+def _cell(scenario_name: str, comm: str, bar) -> dict:
+    named = get_scenario(scenario_name)
+    env = make_env(named, 5, NUM_STEPS, num_particles=NUM_PARTICLES, communication=comm)
+    rows = {p: [] for p in POLICIES}
+    for p in POLICIES:
+        policy = make_policy(p)
+        advance = make_advance(env, policy, 25)
+        for seed in range(NUM_SEEDS):
+            key_src, key_run = jax.random.split(jax.random.key(seed))
+            source = sample_release(key_src, named)
+            run = run_policy(key_run, env, policy, source, NUM_STEPS, 25, advance=advance)
+            s = summarize(run, source=source)
+            if s["steps_to_error_below_5m"] is None:
+                s["steps_to_error_below_5m"] = NUM_STEPS + 1
+            rows[p].append(s)
+            bar.update(1)
+    out = {p: {m: _interval([r[m] for r in rows[p]]) for m in MEASURES} for p in POLICIES}
+    for p in POLICIES:
+        out[p]["never_within_5m"] = int(sum(r["steps_to_error_below_5m"] > NUM_STEPS
+                                            for r in rows[p]))
+    col = lambda p, m: np.asarray([r[m] for r in rows[p]], float)  # noqa: E731
+    ratios = {
+        "cumulative_gain": col("info", MEASURES[0]) / col("random", MEASURES[0]),
+        "last100_gain": col("info", MEASURES[1]) / np.maximum(col("random", MEASURES[1]),
+                                                               1e-12),
+        "posterior_volume_random_over_info": np.exp(col("random", MEASURES[2])
+                                                    - col("info", MEASURES[2])),
+        "density_at_source": col("info", MEASURES[3]) / np.maximum(col("random", MEASURES[3]),
+                                                                    1e-300),
+    }
+    out["info_over_random"] = {k: _interval(v) for k, v in ratios.items()}
+    out["info_over_random"]["reaches_1e3"] = {k: bool(np.median(v) >= 1e3)
+                                              for k, v in ratios.items()}
+    return out
 
-    bare = PlumeSearch(scenario, 5, NUM_STEPS, num_particles=16, belief_updates=False)
-    figures["env_steps_per_s_no_inference_1env"] = _throughput(bare, 1, steps=200)
-    figures["env_steps_per_s_no_inference_1024envs"] = _throughput(bare, 1024, steps=50)
-    figures["env_steps_per_s_5agents_1024particles_1env"] = _throughput(env, 1, steps=20)
-    mpe = _mpe2_throughput()
-    figures["mpe2_simple_spread_steps_per_s"] = mpe
-    figures["ratio_no_inference_1env_over_mpe2"] = (
-        None if mpe is None else figures["env_steps_per_s_no_inference_1env"] / mpe)
+
+def main() -> None:
+    figures = {"num_seeds": NUM_SEEDS, "steps": NUM_STEPS, "agents": 5,
+               "particles": NUM_PARTICLES}
+    total = NUM_SEEDS * len(POLICIES) * len(SCENARIO_NAMES) * len(COMMS)
+    with tqdm(total=total, desc="localize benchmark", unit="run") as bar:
+        for name in SCENARIO_NAMES:
+            for comm in COMMS:
+                bar.set_postfix(scenario=name, communication=comm)
+                figures[f"{name}/{comm}"] = _cell(name, comm, bar)
+    if os.environ.get("INFOMARL_BENCH_THROUGHPUT") == "1":
+        scenario = default_scenario()
+        env = PlumeSearch(scenario, 5, NUM_STEPS, num_particles=1024)
+        bare = PlumeSearch(scenario, 5, NUM_STEPS, num_particles=16, belief_updates=False)
+        figures["env_steps_per_s_no_inference_1env"] = _throughput(bare, 1, steps=200)
+        figures["env_steps_per_s_no_inference_1024envs"] = _throughput(bare, 1024, steps=50)
+        figures["env_steps_per_s_5agents_1024particles_1env"] = _throughput(env, 1, steps=20)
+        mpe = _mpe2_throughput()
+        figures["mpe2_simple_spread_steps_per_s"] = mpe
+        figures["ratio_no_inference_1env_over_mpe2"] = (
+            None if mpe is None else figures["env_steps_per_s_no_inference_1env"] / mpe)
     emit("localize", figures)
 
 
