@@ -32,10 +32,22 @@ import numpy as np
 
 from infomarl.envs.plume_search import MOVES, AgentView
 from infomarl.inference.information import expected_information_gain
+
+# The source-seeking heuristics (infotaxis on SourceSeeking) live in policies.seeking.
+from infomarl.policies.seeking import (
+    SeekingHeuristic,
+    greedy,
+    infotaxis,
+    mean_distance,
+    random_walk,
+    space_aware_infotaxis,
+)
 from infomarl.types import Array, PRNGKey
 
 __all__ = ["Plan", "Heuristic", "planner", "per_agent", "check_plan", "info_gain_motion",
-           "cost_weight_motion", "random_motion", "team_actions_dict", "null_position"]
+           "cost_weight_motion", "random_motion", "team_actions_dict", "null_position",
+           "SeekingHeuristic", "infotaxis", "space_aware_infotaxis", "greedy", "mean_distance",
+           "random_walk"]
 
 
 class Plan(NamedTuple):
