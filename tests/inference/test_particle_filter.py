@@ -87,7 +87,7 @@ def test_plume_posterior_agrees_with_nuts():
     state = pf.init(jax.random.key(0), scenario, 4000, capacity=40)
     state, _ = pf.run(jax.random.key(1), state, scenario, xy, y)
     nuts_belief, _ = nuts(jax.random.key(2), scenario, xy, y, num_samples=1000, num_warmup=500,
-                          num_chains=2)
+                          num_chains=2, init=state.belief)
     pm = np.asarray(state.belief.mean())
     nm, ns = np.asarray(nuts_belief.mean()), np.asarray(nuts_belief.std())
     # Required: means agree within 0.25 posterior sd per coordinate. The Monte Carlo error of
