@@ -83,7 +83,11 @@ def ibis_comparable(scenario, figures, n=10_000, num_steps=300, repeat=5):
     def whole(key, options):
         return pf.run(key, state, scenario, xy, y, options=options)
 
+    floors = []
+
     def timed(options):
+        # On a shared CPU the load drifts: each timed run is paired with a floor timing taken
+        # right after it, and the ratios use the paired floors (``floors``).
         ts = []
         for r in range(repeat):
             out = jax.block_until_ready(whole(jax.random.key(3 + r), options))
@@ -91,12 +95,15 @@ def ibis_comparable(scenario, figures, n=10_000, num_steps=300, repeat=5):
                 continue
             ts.append(timeit(whole, jax.random.key(3 + r), options, repeat=1, warmup=0)
                       ["median_s"])
+            floors.append(min(timeit(bare, p.x, p.y, p.log_rate, xy, y, repeat=3)["median_s"],
+                              timeit(ll, p, repeat=3)["median_s"]))
         return float(np.median(ts)), out
 
     results, move_evals = {}, {}
     for label, options in (("", pf.FilterOptions()),
                            ("fixed5_", pf.FilterOptions(max_mcmc_steps=None))):
         total, (final, infos) = timed(options)
+        per_eval = float(np.median(floors[-(repeat - 1):])) / (n * num_steps)
         moves = np.asarray(infos.num_moves)
         mcmc = np.asarray(infos.num_mcmc_steps)
         # Evaluations the run needs: one per particle and measurement for the reweighting
@@ -119,6 +126,7 @@ def ibis_comparable(scenario, figures, n=10_000, num_steps=300, repeat=5):
         })
     # A run that never resamples: the cost of a non-resampling step inside the scan.
     t_plain, _ = timed(pf.FilterOptions(ess_threshold=1e-9))
+    per_eval = float(np.median(floors)) / (n * num_steps)
     step_s = t_plain / num_steps
     moves_total = figures["ibis_moves"]
     move_s = (results[""] - step_s * num_steps) / max(moves_total, 1)
@@ -133,6 +141,7 @@ def ibis_comparable(scenario, figures, n=10_000, num_steps=300, repeat=5):
         "bare_1e4x300_ms": 1e3 * t_bare,
         "floor_1e4x300_ms": 1e3 * t_floor,
         "floor_evals_per_s": 1.0 / per_eval,
+        "floor_paired_median_ms": 1e3 * per_eval * n * num_steps,
         "scenario_loglik_1e4x300_ms": 1e3 * t_ll,
         "scenario_loglik_over_bare": t_ll / t_bare,
         "particles_ibis_quoted_s": PARTICLES_IBIS_S,
