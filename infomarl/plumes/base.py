@@ -55,6 +55,31 @@ class AbstractSensor(eqx.Module):
     def check_measurement(self, y: ArrayLike, name: str = "y") -> None:
         """Raise ``ValueError``/``TypeError`` (naming ``name``) if concrete ``y`` is invalid."""
 
+    # -- what the expected information gain needs (each final sensor answers for itself) --
+    @abc.abstractmethod
+    def outcome_support(self, max_mean: float | None = None,
+                        tail_eps: float = 1e-6) -> int | None:
+        """Discrete sensors: the number ``V`` of outcomes ``0..V-1`` an exact EIG sums over
+        (with ``max_mean=None``: the support if it does not depend on the mean, else
+        ``None``); continuous sensors: ``None``."""
+
+    @abc.abstractmethod
+    def noise_table(self, mean: ArrayLike) -> tuple[Array, ...]:
+        """The factors of ``log p(y | mean)`` that depend on the mean only, elementwise."""
+
+    @abc.abstractmethod
+    def outcome_table(self, y: ArrayLike) -> tuple[Array, ...]:
+        """The factors of ``log p(y | mean)`` that depend on the outcome only, elementwise."""
+
+    @abc.abstractmethod
+    def grid_log_likelihood(self, outcomes: tuple, noise: tuple) -> Array:
+        """``log p(y | mean)`` from ``outcome_table(y)`` and ``noise_table(mean)`` broadcast
+        together; an impossible outcome scores a finite value <= -1e30."""
+
+    @abc.abstractmethod
+    def log_likelihood_bound(self, outcomes: tuple, noise: tuple) -> tuple | None:
+        """``(a, b)`` with ``log p(y | mean) <= a(mean) + b(y)``, or ``None`` (no bound)."""
+
     def log_likelihood(self, y: ArrayLike, mean: ArrayLike) -> Array:
         """Elementwise ``log p(y | mean)``; broadcasting ``y`` against ``mean``."""
         return self.distribution(mean).log_prob(y)
