@@ -210,7 +210,8 @@ def compilation_cache_dir() -> str | None:
 
 def configure_runtime() -> str | None:
     """What the CLI does before any work: turn on JAX's persistent compilation cache (so a
-    second run with the same settings compiles nothing it already compiled) and keep
+    second run with the same settings compiles nothing it already compiled; equinox's
+    in-program checks then run in ``EQX_ON_ERROR=nan`` mode unless the user set it) and keep
     third-party warnings (deprecations in dependencies) away from the user. Returns the
     cache folder, or ``None``."""
     import warnings
@@ -222,6 +223,15 @@ def configure_runtime() -> str | None:
     warnings.filterwarnings("ignore", message=".*IProgress not found.*")
     cache = compilation_cache_dir()
     if cache is not None:
+        # JAX does not persist executables that hold host callbacks, which equinox's runtime
+        # checks (``error_if``) are; the CLI's inputs are validated eagerly, so with the cache
+        # on those in-program guards return NaN instead (``EQX_ON_ERROR=raise`` keeps them,
+        # at the price of recompiling those programs every run).
+        import os
+        import sys
+
+        if "equinox" not in sys.modules:
+            os.environ.setdefault("EQX_ON_ERROR", "nan")
         jax.config.update("jax_compilation_cache_dir", cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
