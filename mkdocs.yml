@@ -99,4 +99,3 @@ nav:
       - infomarl.policies.hybrid: reference/policies.hybrid.md
       - infomarl.policies.vm3ac: reference/policies.vm3ac.md
       - infomarl.experiments: reference/experiments.md
-      - infomarl.experiments.hybrid: reference/experiments.hybrid.md
