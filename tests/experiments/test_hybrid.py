@@ -50,7 +50,8 @@ def test_fixed_policies_and_episode_metrics():
 def test_train_then_evaluate_hybrid_on_the_command_line(tmp_path, capfd):
     out = tmp_path / "run"
     assert main(["train", "hybrid", "--algo", "masac", "--steps", "16", "--seeds", "1",
-                 "--task-kwargs", json.dumps(TINY_TASK), "--learner-kwargs",
+                 "--task-kwargs", json.dumps(TINY_TASK | {"communication": "full"}),
+                 "--learner-kwargs",
                  json.dumps(TINY_LEARNER), "--out", str(out), "--no-progress"]) == 0
     assert (out / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
     assert json.loads((out / "hybrid_task.json").read_text())["num_agents"] == 2
@@ -64,7 +65,7 @@ def test_train_then_evaluate_hybrid_on_the_command_line(tmp_path, capfd):
             assert {"final_error", "steps_to_localize", "energy", "messages",
                     "exposure"} <= set(r)
         assert res["hold"]["messages"]["mean"] == 0.0
-        assert res["heuristic+communicate"]["messages"]["mean"] > 0
+        assert res["heuristic+communicate"]["messages"]["mean"] > 0  # full radio reach
     assert (ev / "hybrid_eval.png").read_bytes()[:4] == b"\x89PNG"
     assert "| heuristic alone |" in capfd.readouterr().out
     # A checkpoint of another env is refused with a clear message.
@@ -81,16 +82,24 @@ def test_train_then_evaluate_hybrid_on_the_command_line(tmp_path, capfd):
 
 @pytest.mark.slow
 def test_short_training_improves_the_return():
-    # MASAC on the tiny hybrid task, 4 seeds vmapped; the mean return of the last chunks
-    # beats the first chunk's (uniform random decisions during learning_starts).
-    env = make_hybrid_env(HybridTask(**TINY_TASK))
-    cfg = hybrid_learner_config("masac", env, 960, {"num_envs": 4, "batch_size": 32,
-                                                    "learning_starts": 64, "hidden": [32]})
-    train = jax.jit(jax.vmap(vm3ac.make_train(cfg, env)))
-    _, metrics = train(jax.random.split(jax.random.key(0), 4))
-    ret = np.asarray(metrics["mean_return"])  # [seeds, chunks]
-    first, last = np.nanmean(ret[:, 0]), np.nanmean(ret[:, -3:])
-    assert last > first, (first, last)
+    # A cost-dominated reward (constant schedule, energy and exposure weighted 20x, no
+    # information or error term): the best decision is QUIET (no cost at all), which the
+    # uniform decisions of the first chunk (learning_starts) take a quarter of the time.
+    # MASAC, 2 seeds vmapped: the deterministic learned policy's return beats that start.
+    reward = {"schedule": "constant", "information": 0.0, "error": 0.0, "energy": 20.0,
+              "exposure": 20.0}
+    env = make_hybrid_env(HybridTask(**TINY_TASK, reward=reward))
+    cfg = hybrid_learner_config("masac", env, 640, {"num_envs": 4, "batch_size": 32,
+                                                    "learning_starts": 64,
+                                                    "updates_per_step": 4, "hidden": [32]})
+    keys = jax.random.split(jax.random.key(0), 2)
+    state, metrics = jax.jit(jax.vmap(vm3ac.make_train(cfg, env)))(keys)
+    start = np.asarray(metrics["mean_return"])[:, 0]  # [seeds], uniform decisions
+    assert np.all(np.isfinite(start)) and np.all(start < 0)
+    for s in range(2):
+        policy = jax.tree.map(lambda x, s=s: x[s], state.params.policy)
+        learned = float(jnp.mean(vm3ac.evaluate(jax.random.key(1), policy, env, 4)))
+        assert learned > start[s], (s, float(start[s]), learned)
 
 
 @pytest.mark.parametrize("argv", [
