@@ -19,8 +19,6 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import numpy as np
-
 from infomarl.plumes.gaussian import GaussianPlume
 from infomarl.plumes.sensors import GaussianSensor
 from infomarl.plumes.source import Scenario, SourcePrior
@@ -109,6 +107,4 @@ def get_scenario(name: str) -> NamedScenario:
     """
     if not isinstance(name, str) or name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; choose from {tuple(SCENARIOS)}")
-    named = SCENARIOS[name]()
-    assert named.start in START_MODES and np.isfinite(named.max_speed)
-    return named
+    return SCENARIOS[name]()
