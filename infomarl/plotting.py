@@ -55,7 +55,7 @@ def posterior_kde2d(xy: np.ndarray, weights: np.ndarray, bounds: np.ndarray,
     maximum of 1 — visible at any concentration of the posterior.
 
     The kernel is Scott's bandwidth (``ESS^(-1/6)`` times the weighted covariance) but at
-    least ``min_bandwidth`` m per axis (default: 1.5 grid cells), so a posterior narrower than
+    least ``min_bandwidth`` m per axis (default: 3 grid cells), so a posterior narrower than
     a pixel still shows as a spot.
 
     Args:
@@ -80,7 +80,7 @@ def posterior_kde2d(xy: np.ndarray, weights: np.ndarray, bounds: np.ndarray,
     cov = (xy - mean).T @ ((xy - mean) * w[:, None])
     ess = 1.0 / np.sum(w ** 2)
     cell = (bounds[:, 1] - bounds[:, 0]) / bins
-    floor = 1.5 * cell if min_bandwidth is None else np.full(2, float(min_bandwidth))
+    floor = 3.0 * cell if min_bandwidth is None else np.full(2, float(min_bandwidth))
     sd = np.maximum(np.sqrt(np.maximum(np.diag(cov), 0.0)) * ess ** (-1.0 / 6.0), floor)
     xc = np.linspace(bounds[0, 0] + cell[0] / 2, bounds[0, 1] - cell[0] / 2, bins)
     yc = np.linspace(bounds[1, 0] + cell[1] / 2, bounds[1, 1] - cell[1] / 2, bins)
@@ -163,7 +163,7 @@ def plot_localization(path, *, bounds, runs: dict, track_policy: str, particles,
 
     Panels: (1) the domain with each agent's track and measurement locations
     (``track_policy``), the normalized posterior of the source location of agent 0 at the last
-    step as shading (a kernel density with a bandwidth floor of 1.5 grid cells, so it shows
+    step as shading (a kernel density with a bandwidth floor of 3 grid cells, so it shows
     at any concentration; contours at 10 % and 50 % of the peak), and the true source as a
     black X; (2) each agent's concentration history with the 1-sigma
     noise band (dashed); (3) the team's information gain per step (nats) for every policy;
@@ -186,9 +186,9 @@ def plot_localization(path, *, bounds, runs: dict, track_policy: str, particles,
     fig, axes = new_figure(2, 2, figsize=(13, 10), constrained_layout=True)
     ax = axes[0, 0]
     dens, xc, yc = posterior_kde2d(particles[:, :2], weights, bounds)
-    ax.pcolormesh(xc, yc, np.ma.masked_less_equal(dens, 1e-3), cmap="Greys", vmin=0, vmax=1,
-                  shading="nearest")
-    ax.contour(xc, yc, dens, levels=[0.1, 0.5], colors="k", linewidths=0.6, alpha=0.7)
+    ax.pcolormesh(xc, yc, np.ma.masked_less_equal(dens, 1e-3), cmap="Blues", vmin=0, vmax=1,
+                  shading="nearest", zorder=0)
+    ax.contour(xc, yc, dens, levels=[0.1, 0.5], colors="navy", linewidths=1.0, zorder=3)
     pos = run["positions"]
     colors = _cmap("tab10")
     for a in range(pos.shape[1]):
@@ -196,9 +196,9 @@ def plot_localization(path, *, bounds, runs: dict, track_policy: str, particles,
         ax.plot(pos[1:, a, 0], pos[1:, a, 1], ".", color=colors(a), ms=2.5)
         ax.plot(pos[0, a, 0], pos[0, a, 1], "o", color=colors(a), ms=5)
         ax.annotate(str(a), pos[-1, a], color=colors(a), fontsize=9, weight="bold")
-    ax.plot(*truth, "kx", ms=12, mew=3, label="true source")
+    ax.plot(*truth, "x", color="crimson", ms=9, mew=1.5, label="true source", zorder=4)
     ax.set(xlim=bounds[0], ylim=bounds[1], aspect="equal", xlabel="x (m)", ylabel="y (m)",
-           title=f"tracks and measurements ({track_policy}); shading: agent 0's final "
+           title=f"tracks and measurements ({track_policy}); blue: agent 0's final "
                  "posterior (normalized)")
     ax.title.set_fontsize(9)
     ax.legend(fontsize=8, loc="lower left")
