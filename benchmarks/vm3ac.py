@@ -1,7 +1,8 @@
 """VM3-AC against MASAC: matrix games, a short MPE budget with throughput, SMAX win rates.
 
 - **Matrix games** (climbing; penalty ``k`` in -10, -50, -100), the matrix preset, ``SEEDS``
-  seeds: for MASAC, VM3-AC ``mi_bound="paper"`` and ``"marginal"``, how many seeds end with an
+  seeds: for MASAC, VM3-AC ``mi_bound="paper"`` (no warm-up) and ``"marginal"`` (the preset's
+  reward-free MI warm-up), how many seeds end with an
   optimal greedy joint action at ``z = 0`` and at the critic-chosen ``z*``, the expected payoff
   of the sampled behaviour (latent and actions drawn), the critic's largest error against the
   payoff table, and the actual MI between the two agents' actions. One compilation per
@@ -36,7 +37,11 @@ from infomarl.policies.vm3ac import losses
 
 SEEDS = 16
 GAMES = (("climbing", None), ("penalty", -10.0), ("penalty", -50.0), ("penalty", -100.0))
-ALGOS = {"masac": ("masac", {}), "vm3ac_paper": ("vm3ac", {"mi_bound": "paper"}),
+# "vm3ac_paper": the published bound without the MI warm-up (the paper's method; a warm-up
+# on a bound that is never positive only teaches the actors to ignore z); "vm3ac_marginal":
+# the preset, with the reward-free MI warm-up on the matrix games.
+ALGOS = {"masac": ("masac", {}),
+         "vm3ac_paper": ("vm3ac", {"mi_bound": "paper", "mi_warmup_updates": 0}),
          "vm3ac_marginal": ("vm3ac", {"mi_bound": "marginal"})}
 MPE = "MPE_simple_spread_v3"
 MPE_STEPS, MPE_SEEDS = 40_000, 2

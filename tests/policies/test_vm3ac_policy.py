@@ -115,10 +115,31 @@ def test_shared_seed_gives_every_agent_the_same_latent():
     ({"mi_bound": "exact"}, "mi_bound"), ({"latent": "uniform"}, "latent"),
     ({"latent": "categorical", "num_latents": 1}, "num_latents"),
     ({"reward_scale": 0.0}, "reward_scale"), ({"actor_every": 0}, "actor_every"),
-    ({"q_steps": 0}, "q_steps"), ({"beta_mi_end": -1.0}, "beta_mi_end")])
+    ({"q_steps": 0}, "q_steps"), ({"beta_mi_end": -1.0}, "beta_mi_end"),
+    ({"mi_warmup_updates": -1}, "mi_warmup_updates"),
+    ({"mi_warmup_updates": 2.5}, "mi_warmup_updates"),
+    ({"mi_warmup_updates": True}, "mi_warmup_updates"),
+    ({"mi_warmup_updates": 10, "latent_dim": 0}, "mi_warmup_updates"),  # no latent
+    ({"mi_warmup_alpha": -0.1}, "mi_warmup_alpha"),
+    ({"mi_warmup_alpha": float("inf")}, "mi_warmup_alpha"),
+    ({"mi_warmup_updates": 1175}, "mi_warmup_updates")])  # = every update of the run
 def test_config_validation(kwargs, match):
     with pytest.raises(ValueError, match=match):
         VM3ACConfig(**kwargs)
+
+
+def test_mi_warmup_budget():
+    """The warm-up counts gradient updates after ``learning_starts``: the default run has
+    (13 chunks x 100 iterations - 125 exploration iterations) x 1 update = 1175."""
+    cfg = VM3ACConfig()
+    assert (cfg.start_iterations, cfg.learning_updates) == (125, 1175)
+    assert VM3ACConfig(mi_warmup_updates=1174).mi_warmup_updates == 1174
+    # The warm-up turns the MI machinery on even where beta_mi is 0 after it.
+    assert VM3ACConfig(beta_mi=0.0, mi_warmup_updates=10).use_mi
+    assert not VM3ACConfig(beta_mi=0.0).use_mi
+    with pytest.raises(ValueError, match="mi_warmup_updates"):
+        vm3ac.masac_config(mi_warmup_updates=10)
+    assert vm3ac.masac_config(mi_warmup_updates=0).mi_warmup_updates == 0
 
 
 def test_masac_shares_everything_but_the_mi_and_the_latent():

@@ -20,6 +20,10 @@ one, the JaxMARL convention; otherwise the concatenated observations).
   actions sampled jointly under one ``z``: reparameterized tanh-Gaussians, or for discrete
   actions the exact expectation over each agent's own action. Action masks (SMAX) are
   honoured everywhere.
+- **MI warm-up** (``mi_warmup_updates``, not in the paper; the matrix preset's default): the
+  first updates ascend the MI bound without the reward, so that the latent values map to
+  different coordinated joint actions; reward learning follows and the critic chooses ``z*``
+  among them. ``mi_warmup_updates = 0`` with ``mi_bound="paper"`` is the published method.
 - **Execution** (:func:`act`): each agent needs only its own observation and ``z``: ``z = 0``,
   the shared-seed sequence ``z_t`` (:func:`shared_latent`, no communication), or ``z*``, the
   latent the centralized critic rates best, chosen at the end of training and stored with the

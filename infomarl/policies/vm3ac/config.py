@@ -62,8 +62,28 @@ class VM3ACConfig:
         beta_mi: weight of the MI bound (>= 0; 0 turns it off); the only difference between
             VM3-AC and MASAC besides the latent.
         beta_mi_end: ``None`` (a constant ``beta_mi``) or the weight reached at the end of the
-            run, linearly over the updates (e.g. an MI warm-up: ``beta_mi = 1`` annealed to
-            0, after which the critic chooses ``z*`` among the coordinated modes).
+            run, linearly over the updates (over the updates after the warm-up when
+            ``mi_warmup_updates > 0``).
+        mi_warmup_updates: a reward-free MI warm-up: for the first ``mi_warmup_updates``
+            gradient updates after ``learning_starts`` the actors ascend only the MI bound
+            plus ``mi_warmup_alpha`` times their entropy (the critic's value is left out of
+            the actor's objective, and without it only the ratio of the two weights
+            matters; the critic and the variational q still learn from the replay data, the
+            temperature is not tuned). ``beta_mi`` (annealed to ``beta_mi_end``) applies
+            after the warm-up, and may be 0 there. The latent
+            values then stand for different coordinated joint actions; the reward learning
+            that follows starts from them, and the critic picks ``z*`` among them (an
+            equilibrium-selection device: on the climbing game independent soft policies
+            end at the sub-optimal (1, 1) whatever the regulariser). 0 (the dataclass
+            default): no warm-up, the published method; the matrix preset uses 1000 of its
+            3000 updates. Needs a latent (not MASAC).
+        mi_warmup_alpha: the actors' entropy temperature during the warm-up (``alpha``
+            afterwards). Small but not the run's ``alpha``: near uniform policies the
+            actions' MI is of fourth order in the policies' deviation from uniform and the
+            entropy bonus of second order, so with the run's temperature the uniform
+            policies are a local maximum and the warm-up never leaves them (climbing, alpha
+            0.1, beta 1: I(a^0; a^1) = 0.00 nats after 1000 updates). 0 lets the per-latent
+            policies saturate.
         mi_bound: ``"marginal"`` (default; ``H(a^j | s)`` over the latent mixture plus
             ``E log q``: a lower bound on the actions' MI) or ``"paper"`` (``H(a^j | s, z)``
             plus ``E log q``, as published; never positive).
@@ -102,6 +122,8 @@ class VM3ACConfig:
     reward_scale: float = 1.0
     beta_mi: float = 0.1
     beta_mi_end: float | None = None
+    mi_warmup_updates: int = 0
+    mi_warmup_alpha: float = 0.01
     mi_bound: str = "marginal"
     latent: str = "gaussian"
     latent_dim: int = 8
@@ -114,7 +136,7 @@ class VM3ACConfig:
         for name in ("total_steps", "num_envs", "steps_per_chunk", "updates_per_step",
                      "actor_every", "q_steps", "buffer_size", "batch_size", "mixture_size"):
             _int(name, getattr(self, name), 1)
-        for name in ("learning_starts", "latent_dim"):
+        for name in ("learning_starts", "latent_dim", "mi_warmup_updates"):
             _int(name, getattr(self, name), 0)
         _int("num_latents", self.num_latents, 0)
         for name in ("actor_lr", "critic_lr", "q_lr", "alpha_lr", "max_grad_norm", "alpha",
@@ -130,6 +152,20 @@ class VM3ACConfig:
                 or not math.isfinite(self.beta_mi_end) or self.beta_mi_end < 0):
             raise ValueError(f"`beta_mi_end` must be None or finite and >= 0, got "
                              f"{self.beta_mi_end!r}")
+        if isinstance(self.mi_warmup_alpha, bool) or not (
+                isinstance(self.mi_warmup_alpha, int | float)
+                and math.isfinite(self.mi_warmup_alpha) and self.mi_warmup_alpha >= 0):
+            raise ValueError(f"`mi_warmup_alpha` must be finite and >= 0, got "
+                             f"{self.mi_warmup_alpha!r}")
+        if self.mi_warmup_updates > 0:
+            if self.z_size == 0:
+                raise ValueError(f"`mi_warmup_updates` ({self.mi_warmup_updates}) needs a "
+                                 f"latent (`latent_dim` > 0 or a categorical latent): "
+                                 f"MASAC has no warm-up")
+            if self.mi_warmup_updates >= self.learning_updates:
+                raise ValueError(f"`mi_warmup_updates` ({self.mi_warmup_updates}) must be "
+                                 f"fewer than the run's {self.learning_updates} gradient "
+                                 f"updates after `learning_starts`")
         if not 0.0 <= self.gamma <= 1.0:
             raise ValueError(f"`gamma` must lie in [0, 1], got {self.gamma!r}")
         if not 0.0 < self.tau <= 1.0:
@@ -163,8 +199,10 @@ class VM3ACConfig:
 
     @property
     def use_mi(self) -> bool:
-        """Whether the MI bound is on (``beta_mi > 0`` or ``beta_mi_end > 0``)."""
-        return self.beta_mi > 0 or (self.beta_mi_end or 0.0) > 0
+        """Whether the MI bound is on (``beta_mi > 0``, ``beta_mi_end > 0`` or an MI
+        warm-up)."""
+        return (self.beta_mi > 0 or (self.beta_mi_end or 0.0) > 0
+                or self.mi_warmup_updates > 0)
 
     @property
     def z_size(self) -> int:
@@ -180,6 +218,18 @@ class VM3ACConfig:
     def num_chunks(self) -> int:
         """Chunks of the run: ``ceil(total_steps / (steps_per_chunk * num_envs))``."""
         return -(-self.total_steps // self.steps_per_chunk_total)
+
+    @property
+    def start_iterations(self) -> int:
+        """Iterations of uniform random actions before learning:
+        ``ceil(learning_starts / num_envs)``."""
+        return -(-self.learning_starts // self.num_envs)
+
+    @property
+    def learning_updates(self) -> int:
+        """Gradient updates of the run after ``learning_starts`` (the warm-up's budget)."""
+        iters = self.num_chunks * self.steps_per_chunk - self.start_iterations
+        return max(iters, 0) * self.updates_per_step
 
     @property
     def algorithm(self) -> str:
@@ -210,7 +260,7 @@ def masac_config(**kwargs) -> VM3ACConfig:
 
     Everything else (temperature, target entropy, critic, replay) is shared with VM3-AC.
     """
-    for name in ("beta_mi", "latent_dim", "beta_mi_end"):
+    for name in ("beta_mi", "latent_dim", "beta_mi_end", "mi_warmup_updates"):
         if kwargs.get(name) not in (None, 0):
             raise ValueError(f"MASAC has `{name}` = 0, got {kwargs[name]!r}")
     if kwargs.get("latent", "gaussian") != "gaussian":
@@ -241,8 +291,12 @@ PRESETS: dict[str, dict] = {
                  learn_alpha=True, hidden=(64, 64), bootstrap="auto"),
 }
 VM3AC_EXTRAS: dict[str, dict] = {
-    # An MI warm-up: beta 1 -> 0 over the run; the critic then picks z* among the modes.
-    "matrix": dict(beta_mi=1.0, beta_mi_end=0.0, latent="categorical", num_latents=8),
+    # A reward-free MI warm-up (1000 of the 3000 updates, temperature 0.01): the latent
+    # values take different coordinated joint actions; then reward learning with a small
+    # beta that keeps them apart, and the critic picks z* among the modes (16 seeds,
+    # climbing: 8/16 optimal at z*, MASAC 0/16, no warm-up 0/16; penalty k = -10: 16/16).
+    "matrix": dict(beta_mi=0.1, mi_warmup_updates=1000, mi_warmup_alpha=0.01,
+                   latent="categorical", num_latents=8),
     "mpe": dict(beta_mi=0.05, latent="gaussian", latent_dim=4, mixture_size=8),
     "smax": dict(beta_mi=0.05, latent="categorical", num_latents=8),
 }

@@ -148,7 +148,7 @@ def critic_loss(critics: Critic, state: Array, enc: Array, target: Array) -> Arr
 def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, obs: Array,
                         state: Array, z: Array, zs: Array, log_w: Array, index: Array,
                         mask: Array | None, *, alpha, beta: float, bound: str,
-                        use_mi: bool) -> Array:
+                        use_mi: bool, reward_weight=1.0) -> Array:
     """Discrete actor loss with the exact expectation over each agent's own action.
 
     For agent ``j`` with the others' sampled options ``a^{-j}`` held fixed, and ``c`` its own
@@ -160,7 +160,8 @@ def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, ob
         loss = mean_b [ - sum_j sum_c pi^j(c) J_j(c) - beta sum_j H(pi^j_marginal) ]
 
     (the last term for the ``"marginal"`` bound, differentiated through every mixture
-    latent; the ``beta`` terms only where ``use_mi``).
+    latent; the ``beta`` terms only where ``use_mi``). ``reward_weight`` multiplies the
+    critic's ``min_k Q_k``: 0 during the reward-free MI warm-up, else 1.
 
     Args:
         obs: ``[B, N, obs_dim]``; state: ``[B, state_dim]``; z: ``[B, z_size]``;
@@ -180,7 +181,7 @@ def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, ob
         own = jnp.eye(n, dtype=bool)[:, None, :, None]
         cand = jnp.where(own, jnp.eye(k, dtype=jnp.float32)[None, :, None, :], cand)
         q = jax.vmap(jax.vmap(lambda e: jnp.min(q_values(critics, s, e))))(cand)  # [N, K]
-        value = q - alpha * logp
+        value = reward_weight * q - alpha * logp
         extra = 0.0
         if use_mi:
             # log q^k(a^k | rest) for every candidate: [N (j), K (c), N (k)].
@@ -201,10 +202,11 @@ def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, ob
 
 def actor_loss_continuous(policy: Policy, critics: Critic, qnets: VariationalQ, obs: Array,
                           state: Array, z: Array, zs: Array, log_w: Array, noise: Array, *,
-                          alpha, beta: float, bound: str, use_mi: bool) -> Array:
-    """Reparameterized actor loss ``-mean_b [min_k Q_k(s, a) - alpha sum_j log pi^j +
+                          alpha, beta: float, bound: str, use_mi: bool,
+                          reward_weight=1.0) -> Array:
+    """Reparameterized actor loss ``-mean_b [w min_k Q_k(s, a) - alpha sum_j log pi^j +
     beta sum_j (H_j + log q^j(u^j | a^{-j}, s))]``, all agents' actions drawn jointly under
-    one ``z`` per transition.
+    one ``z`` per transition; ``w = reward_weight`` (0 during the reward-free MI warm-up).
 
     Args:
         obs: ``[B, N, obs_dim]``; state: ``[B, state_dim]``; z: ``[B, z_size]``;
@@ -213,7 +215,8 @@ def actor_loss_continuous(policy: Policy, critics: Critic, qnets: VariationalQ, 
     """
     def one(o, s, zz, zm, lw, eps):
         smp = sample_from_noise(policy, o, zz, eps)
-        value = jnp.min(q_values(critics, s, smp.enc)) - alpha * jnp.sum(smp.logp)
+        value = (reward_weight * jnp.min(q_values(critics, s, smp.enc))
+                 - alpha * jnp.sum(smp.logp))
         if use_mi:
             h = policy_entropies(policy, o, zz, zm, lw, smp, bound)
             value = value + beta * jnp.sum(mi_bound_terms(h, log_q(qnets, s, smp, False)))

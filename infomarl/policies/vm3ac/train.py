@@ -253,15 +253,20 @@ class _Updater:
         updates, opt_state = self.opts.critic.update(grads, opt_state, params.critics)
         return optax.apply_updates(params.critics, updates), opt_state, loss
 
-    def actor_step(self, key, params: Params, opt_state, batch: dict, beta):
-        """One actor update: ``(policy, opt_state, loss, entropy [B, N])``."""
+    def actor_step(self, key, params: Params, opt_state, batch: dict, beta,
+                   reward_weight=1.0):
+        """One actor update: ``(policy, opt_state, loss, entropy [B, N])``; ``reward_weight``
+        multiplies the critic's value in the objective (0 in the MI warm-up)."""
         c, spec = self.config, self.spec
-        alpha = jnp.exp(params.log_alpha)
+        # The warm-up has its own temperature (``mi_warmup_alpha``).
+        alpha = (jnp.exp(params.log_alpha) * reward_weight
+                 + c.mi_warmup_alpha * (1.0 - reward_weight))
         obs, states, mask = batch["obs"], batch["state"], self.masks(batch, "")
         b = obs.shape[0]
         key_z, key_a = jax.random.split(key)
         z, zs, lw = self.latents(key_z, b)
-        kw = dict(alpha=alpha, beta=beta, bound=c.mi_bound, use_mi=c.use_mi)
+        kw = dict(alpha=alpha, beta=beta, bound=c.mi_bound, use_mi=c.use_mi,
+                  reward_weight=reward_weight)
         if spec.discrete:
             cur = self.sample_batch(key_a, params.policy, obs, z, mask)
             loss, grads = jax.value_and_grad(L.actor_loss_discrete)(
@@ -309,10 +314,19 @@ class _Updater:
         frac = jnp.clip(progress, 0.0, 1.0)
         return c.beta_mi + (c.beta_mi_end - c.beta_mi) * frac
 
-    def update(self, key, params: Params, opt: OptStates, batch: dict, do_actor, progress):
-        """One gradient update at ``progress`` (0 .. 1) of the run: ``(params, opt, losses)``."""
+    def update(self, key, params: Params, opt: OptStates, batch: dict, do_actor, progress,
+               warmup=False):
+        """One gradient update at ``progress`` (0 .. 1) of the run: ``(params, opt, losses)``.
+
+        ``warmup``: a reward-free MI warm-up update (the actor's objective leaves out the
+        critic's value; see ``VM3ACConfig.mi_warmup_updates``)."""
         c = self.config
         beta = self.beta(progress)
+        reward_weight = 1.0 - jnp.asarray(warmup, jnp.float32)
+        # The warm-up's actor objective is the bound itself (weight 1) plus mi_warmup_alpha x
+        # the entropy: without the reward only their ratio matters.
+        actor_beta = reward_weight * beta + (1.0 - reward_weight) if c.mi_warmup_updates \
+            else beta
         key_critic, key_actor, key_q = jax.random.split(key, 3)
         critics, c_opt, c_loss = self.critic_step(key_critic, params, opt.critic, batch, beta)
         params = eqx.tree_at(lambda p: p.critics, params, critics)
@@ -320,7 +334,7 @@ class _Updater:
         def actor_part(args):
             params, opt = args
             policy, a_opt, a_loss, ent = self.actor_step(key_actor, params, opt.actor, batch,
-                                                         beta)
+                                                         actor_beta, reward_weight)
             if c.use_mi:
                 q_opt, qnets = opt.q, params.qnets
                 for k in jax.random.split(key_q, c.q_steps):  # q refit faster than the actor
@@ -330,6 +344,10 @@ class _Updater:
                 qnets, q_opt, q_loss = params.qnets, opt.q, jnp.zeros(())
             if c.learn_alpha:
                 log_alpha, t_opt = self.temperature_step(params, opt.alpha, ent)
+                if c.mi_warmup_updates:  # the temperature waits for the end of the warm-up
+                    log_alpha, t_opt = jax.tree.map(
+                        lambda new, old: jnp.where(warmup, old, new), (log_alpha, t_opt),
+                        (params.log_alpha, opt.alpha))
             else:
                 log_alpha, t_opt = params.log_alpha, opt.alpha
             params = Params(policy, params.critics, params.target_critics, qnets, log_alpha)
@@ -526,9 +544,15 @@ def make_trainer(config: VM3ACConfig, env) -> Trainer:
             key_sample, key_update = jax.random.split(k)
             batch = sample(buffer_state, key_sample)
             count = iteration * c.updates_per_step + u
-            progress = count / (c.num_chunks * c.steps_per_chunk * c.updates_per_step)
+            learned = (iteration - start_iters) * c.updates_per_step + u  # updates before it
+            warm = c.mi_warmup_updates
+            if warm:  # the anneal runs over the updates after the warm-up
+                progress = (learned - warm) / (c.learning_updates - warm)
+            else:
+                progress = count / (c.num_chunks * c.steps_per_chunk * c.updates_per_step)
             params, opt, losses = updater.update(key_update, params, opt, batch,
-                                                 count % c.actor_every == 0, progress)
+                                                 count % c.actor_every == 0, progress,
+                                                 learned < warm)
             return (params, opt), losses
 
         def run(args):
