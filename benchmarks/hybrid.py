@@ -33,6 +33,7 @@ from infomarl.experiments.hybrid import (
     run_train_hybrid,
 )
 from infomarl.experiments.train import load_policy
+from infomarl.tree import take
 
 STEPS = int(os.environ.get("HYBRID_STEPS", 2400))
 EPISODES = int(os.environ.get("HYBRID_EPISODES", 20))
@@ -56,7 +57,7 @@ def main() -> None:
                                                 if h["mean_return"][0] is not None), None),
                           "final_return": summary["final_mean_return_per_seed"][0]}
         policy, _, _ = load_policy(OUT / algo)
-        learned[f"learned ({algo})"] = learned_policy(jax.tree.map(lambda x: x[0], policy))
+        learned[f"learned ({algo})"] = learned_policy(take(policy, 0))
     results = {}
     for scenario in SCENARIOS:
         env = make_hybrid_env(task, scenario)

@@ -30,6 +30,7 @@ from infomarl.envs.source_seeking import SourceSeeking
 from infomarl.experiments.seek import _init, make_advance, run_episodes, summarize
 from infomarl.inference.grid import HitModel
 from infomarl.policies.seeking import make_seeking_policy
+from infomarl.tree import take
 
 OTTO = {"infotaxis": (11.7, 0.7), "space_aware_infotaxis": (11.3, 0.7)}
 OTTO_MS_PER_STEP = (13.0, 30.0)
@@ -98,7 +99,7 @@ def throughput(lam: float, episodes: int, slots: int = 256) -> dict:
     floor_fn = _floor(env, pol, slots)
     floor = slots * CHUNK / _rate(floor_fn, key, carry.state)
     alone_fn = _floor(env, pol, 1)
-    one_state = jax.tree.map(lambda v: v[:1], carry.state)
+    one_state = take(carry.state, slice(0, 1))
     alone = CHUNK / _rate(alone_fn, key, one_state, repeat=20)
     otto_rates = [1000.0 / ms for ms in OTTO_MS_PER_STEP]
     return {"lambda_over_dx": lam, "grid_size": env.model.grid_size, "slots": slots,

@@ -17,6 +17,7 @@ from infomarl.inference.decentralized import FLOATS_PER_MEASUREMENT, SharingStat
 from infomarl.inference.particle_filter import FilterState
 from infomarl.plumes.scenarios import START_MODES
 from infomarl.plumes.source import Scenario, SourceParams
+from infomarl.tree import take
 from infomarl.types import Array, PRNGKey
 
 __all__ = ["PlumeSearch", "PlumeSearchState", "AgentView", "MOVES", "COMMUNICATION_MODES",
@@ -125,7 +126,7 @@ class AgentView(NamedTuple):
     def agent(self, i: int) -> AgentView:
         """The view of agent ``i`` alone (every per-agent field indexed by ``i``)."""
         shared = {"scenario", "max_speed"}
-        return AgentView(**{k: (v if k in shared else jax.tree.map(lambda x: x[i], v))
+        return AgentView(**{k: (v if k in shared else take(v, i))
                             for k, v in self._asdict().items()})
 
     @staticmethod
@@ -191,7 +192,7 @@ class PlumeSearch(MultiAgentEnv):
     """
 
     scenario: Scenario
-    n_agents: int = eqx.field(static=True)
+    _num_agents: int = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
     num_particles: int = eqx.field(static=True)
     communication: str = eqx.field(static=True)
@@ -215,7 +216,7 @@ class PlumeSearch(MultiAgentEnv):
         if not isinstance(scenario, Scenario):
             raise TypeError(f"`scenario` must be a Scenario, got {type(scenario).__name__}")
         self.scenario = scenario
-        self.n_agents = check_positive_int("num_agents", num_agents)
+        self._num_agents = check_positive_int("num_agents", num_agents)
         self.max_steps = check_positive_int("max_steps", max_steps)
         self.num_particles = check_positive_int("num_particles", num_particles)
         if communication not in COMMUNICATION_MODES:
@@ -241,8 +242,8 @@ class PlumeSearch(MultiAgentEnv):
             self.start, self.start_positions = start, None
         else:
             pos = jnp.asarray(start, jnp.result_type(float))
-            if pos.shape != (self.n_agents, 2) or not bool(jnp.all(jnp.isfinite(pos))):
-                raise ValueError(f"`start` must be finite positions [{self.n_agents}, 2], got "
+            if pos.shape != (self.num_agents, 2) or not bool(jnp.all(jnp.isfinite(pos))):
+                raise ValueError(f"`start` must be finite positions [{self.num_agents}, 2], got "
                                  f"shape {pos.shape}")
             self.start, self.start_positions = "fixed", pos
         # Built once: the measurement-sharing scheme the agents' filters are updated with.
@@ -253,17 +254,22 @@ class PlumeSearch(MultiAgentEnv):
     # -- API ---------------------------------------------------------------------------------
     @property
     def agents(self) -> tuple[str, ...]:
-        return tuple(f"agent_{i}" for i in range(self.n_agents))
+        return tuple(f"agent_{i}" for i in range(self._num_agents))
+
+    @property
+    def num_agents(self) -> int:
+        """``A``, the number of agents."""
+        return self._num_agents
 
     @property
     def obs_size(self) -> int:
         """Length of one agent's observation vector."""
-        return 14 + 3 * (self.n_agents - 1)
+        return 14 + 3 * (self.num_agents - 1)
 
     @property
     def capacity(self) -> int:
         """Measurement-log capacity of each filter: every measurement of an episode fits."""
-        per_step = 1 if self.communication == "none" else self.n_agents
+        per_step = 1 if self.communication == "none" else self.num_agents
         return self.max_steps * per_step
 
     def observation_space(self, agent: str) -> Box:
@@ -284,7 +290,7 @@ class PlumeSearch(MultiAgentEnv):
         if self.start == "fixed":
             return self.start_positions
         if self.start == "random":
-            return jax.random.uniform(key, (self.n_agents, 2), minval=lo, maxval=hi)
+            return jax.random.uniform(key, (self.num_agents, 2), minval=lo, maxval=hi)
         # A line 5 % of the domain in from an edge: downwind / upwind edges run crosswind,
         # the crosswind edge runs downwind.
         direction = getattr(self.scenario.plume, "wind_direction", 0.0)
@@ -294,7 +300,7 @@ class PlumeSearch(MultiAgentEnv):
                          "crosswind": (-cross, wind)}[self.start]
         centre, half = (lo + hi) / 2, (hi - lo) / 2
         edge = centre + 0.9 * half * normal
-        offsets = jnp.linspace(-0.4, 0.4, self.n_agents) if self.n_agents > 1 else jnp.zeros(1)
+        offsets = jnp.linspace(-0.4, 0.4, self.num_agents) if self.num_agents > 1 else jnp.zeros(1)
         return jnp.clip(edge + offsets[:, None] * (hi - lo) * along, lo, hi)
 
     def reset(self, key: PRNGKey, source: SourceParams | None = None):
@@ -310,7 +316,7 @@ class PlumeSearch(MultiAgentEnv):
             source = SourceParams(*(jnp.asarray(v, jnp.result_type(float)) for v in source))
         dtype = jnp.result_type(float)  # float32, or float64 under JAX_ENABLE_X64
         positions = self.initial_positions(key_pos).astype(dtype)
-        a = self.n_agents
+        a = self.num_agents
         team = self.fusion.init(key_filters, a, self.num_particles, self.capacity)
         deployed = jnp.broadcast_to(positions[None], (a, a, 2))
         zeros_f, zeros_i = jnp.zeros(a, dtype), jnp.zeros(a, jnp.int32)
@@ -322,7 +328,7 @@ class PlumeSearch(MultiAgentEnv):
 
     def graph(self, positions: Array, alive: Array | None = None) -> decentralized.CommGraph:
         """The communication graph at ``positions[A, 2]`` (before message loss)."""
-        a = self.n_agents
+        a = self.num_agents
         if self.communication == "none":
             links = jnp.eye(a, dtype=bool)
         elif self.communication == "full":
@@ -364,7 +370,7 @@ class PlumeSearch(MultiAgentEnv):
         return arr
 
     def _check_mask(self, name: str, mask):
-        a = self.n_agents
+        a = self.num_agents
         if mask is None:
             return jnp.ones((a,), bool)
         mask = jnp.asarray(mask)
@@ -397,7 +403,7 @@ class PlumeSearch(MultiAgentEnv):
         actions = self.check_actions(actions)
         transmit = self._check_mask("transmit", transmit)
         active = self._check_mask("active", active)
-        a = self.n_agents
+        a = self.num_agents
         eye = jnp.eye(a, dtype=bool)
         key_noise, key_fusion, key_links = jax.random.split(key, 3)
         lo, hi = self.scenario.prior.lo, self.scenario.prior.hi
@@ -478,7 +484,7 @@ class PlumeSearch(MultiAgentEnv):
         """
         if not isinstance(state, PlumeSearchState):
             raise TypeError(f"`state` must be a PlumeSearchState, got {type(state).__name__}")
-        a = self.n_agents
+        a = self.num_agents
         got = state.filters.belief.log_weights.shape[-2]
         if state.positions.shape[-2:] != (a, 2) or got != a or state.links.shape[-1] != a:
             raise ValueError(f"`state` is not a state of this env ({a} agents): positions "

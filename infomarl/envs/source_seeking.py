@@ -106,7 +106,7 @@ class SourceSeeking(MultiAgentEnv):
     adjacency: Array
     initial_log_beliefs: Array
     initial_cdf: Array
-    n_agents: int = eqx.field(static=True)
+    _num_agents: int = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
 
     def __init__(self, model: HitModel, num_agents: int = 1, max_steps: int = 1000, *,
@@ -114,9 +114,9 @@ class SourceSeeking(MultiAgentEnv):
         if not isinstance(model, HitModel):
             raise TypeError(f"`model` must be a HitModel, got {type(model).__name__}")
         self.model = model
-        self.n_agents = check_positive_int("num_agents", num_agents)
+        self._num_agents = check_positive_int("num_agents", num_agents)
         self.max_steps = check_positive_int("max_steps", max_steps)
-        a = self.n_agents
+        a = self.num_agents
         if isinstance(communication, str):
             if communication not in COMMUNICATION:
                 raise ValueError(f"`communication` must be one of {COMMUNICATION} or an "
@@ -136,7 +136,12 @@ class SourceSeeking(MultiAgentEnv):
     # -- API ---------------------------------------------------------------------------------
     @property
     def agents(self) -> tuple[str, ...]:
-        return tuple(f"agent_{i}" for i in range(self.n_agents))
+        return tuple(f"agent_{i}" for i in range(self._num_agents))
+
+    @property
+    def num_agents(self) -> int:
+        """``A``, the number of agents."""
+        return self._num_agents
 
     @property
     def dims(self) -> int:
@@ -166,7 +171,7 @@ class SourceSeeking(MultiAgentEnv):
         u = jax.random.uniform(key_src, (), cdf.dtype) * cdf[-1]
         flat = jnp.minimum(jnp.sum(cdf <= u), cdf.shape[0] - 1)  # inverse CDF, one uniform
         source = jnp.stack(jnp.unravel_index(flat, self.model.shape)).astype(jnp.int32)
-        a = self.n_agents
+        a = self.num_agents
         state = SeekingState(
             source=source,
             positions=jnp.broadcast_to(jnp.asarray(self.model.centre, jnp.int32),
@@ -183,7 +188,7 @@ class SourceSeeking(MultiAgentEnv):
         acts = stack_actions(self, actions).astype(jnp.int32)
         positions = self.move(state.positions, acts)
         found = jnp.any(jnp.all(positions == state.source, -1))
-        keys = jax.random.split(key, self.n_agents)
+        keys = jax.random.split(key, self.num_agents)
         hits = jax.vmap(self.model.sample_hit, in_axes=(0, None, 0))(keys, state.source,
                                                                       positions)
 
@@ -216,11 +221,11 @@ class SourceSeeking(MultiAgentEnv):
     def agent_views(self, state: SeekingState) -> SeekingView:
         """What the planners see: own beliefs, cells, the graph, the time."""
         return SeekingView(state.beliefs, state.positions, self.adjacency,
-                           jnp.broadcast_to(state.step, (self.n_agents,)))
+                           jnp.broadcast_to(state.step, (self.num_agents,)))
 
     def _obs(self, state: SeekingState) -> dict[str, Array]:
         scale = 1.0 / max(self.model.grid_size - 1, 1)
-        probs = jnp.exp(state.beliefs.log_probs).reshape(self.n_agents, -1)
+        probs = jnp.exp(state.beliefs.log_probs).reshape(self.num_agents, -1)
         obs = jnp.concatenate([state.positions * scale,
                                state.last_hits[:, None].astype(probs.dtype), probs], -1)
         obs = obs.astype(jnp.float32)

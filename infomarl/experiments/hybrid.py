@@ -28,6 +28,7 @@ from infomarl.policies.hybrid import (
     HybridPlumeSearch,
     HybridRewardConfig,
 )
+from infomarl.tree import take
 
 __all__ = ["HybridTask", "ALGOS", "FIXED_POLICIES", "make_hybrid_env", "hybrid_learner_config",
            "fixed_policy", "learned_policy", "rollout", "evaluate_policies",
@@ -164,7 +165,7 @@ def rollout(key, env: HybridPlumeSearch, decide, source):
 
     (_, state), (errors, decisions) = jax.lax.scan(
         body, (obs, state), jax.random.split(key_run, env.num_macro_steps))
-    return {"error": errors.reshape(-1, env.base.n_agents), "decisions": decisions,
+    return {"error": errors.reshape(-1, env.base.num_agents), "decisions": decisions,
             "energy": state.energy, "exposure": state.exposure,
             "messages": state.base.messages, "distance": state.base.distance}
 
@@ -351,7 +352,7 @@ def run_evaluate_hybrid(checkpoint, *, episodes: int = 20, out="results",
         raise ValueError(f"checkpoint {str(checkpoint)!r} was not trained on the hybrid env "
                          f"(env {header.get('env')!r}); train one with `infomarl train hybrid`")
     task = HybridTask.from_dict(json.loads(task_file.read_text()))
-    policy0 = jax.tree.map(lambda x: x[0], policy)
+    policy0 = take(policy, 0)
     name = f"learned ({header.get('algorithm', 'vm3ac')})"
     results = {}
     for scenario in scenarios:

@@ -23,6 +23,7 @@ from infomarl.policies.heuristics import (
     random_motion,
     team_actions_dict,
 )
+from infomarl.tree import take
 
 __all__ = ["LocalizeConfig", "POLICIES", "make_policy", "make_env", "make_advance", "run_policy",
            "run_localize", "sample_release", "summarize", "density_at"]
@@ -106,7 +107,7 @@ def make_advance(env: PlumeSearch, policy: Heuristic, chunk: int):
     def advance(key, state, num_valid):
         def one(state, k):
             key_act, key_step = jax.random.split(k)
-            plan = check_plan(policy.plan(key_act, env.agent_views(state)), env.n_agents,
+            plan = check_plan(policy.plan(key_act, env.agent_views(state)), env.num_agents,
                               f"policy {policy.name!r}")
             _, state, _, _, info = env.step_env(key_step, state,
                                                 team_actions_dict(env, plan.actions),
@@ -278,7 +279,7 @@ def run_localize(config: LocalizeConfig = LocalizeConfig()) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     first = config.policies[0]
     final = runs[first]["state"]
-    belief = jax.tree.map(lambda v: v[0], final.filters.belief)
+    belief = take(final.filters.belief, 0)
     noise = np.asarray(scenario.sensor.noise_std(jnp.asarray(runs[first]["measurements"])))
     png = plot_localization(
         out / "localize.png", bounds=np.asarray(scenario.prior.bounds), runs=runs,

@@ -23,6 +23,7 @@ from infomarl.policies.seeking import (
     announcement_messages,
     make_seeking_policy,
 )
+from infomarl.tree import take
 from infomarl.types import Array, PRNGKey
 
 __all__ = ["SeekConfig", "EpisodeResults", "make_advance", "run_episodes", "summarize",
@@ -138,7 +139,7 @@ def _compact(carry: _Carry, num_episodes: int, factor: int = 8) -> _Carry:
         return carry
     idx = np.concatenate([live, np.full(small - live.size, live[0] if live.size else 0)])
     idle = jnp.arange(small) >= live.size
-    state = jax.tree.map(lambda v: v[idx], carry.state)
+    state = take(carry.state, idx)
     episode = jnp.where(idle, num_episodes, carry.episode[idx])
     return carry._replace(state=state, episode=episode)
 
@@ -187,7 +188,7 @@ def run_episodes(key: PRNGKey, env: SourceSeeking, policy: SeekingHeuristic,
     bar.close()
     arrival = np.asarray(carry.arrival)
     return EpisodeResults(arrival, np.asarray(carry.found), np.asarray(carry.messages),
-                          np.asarray(carry.initial_hit), int(arrival.sum()) * env.n_agents,
+                          np.asarray(carry.initial_hit), int(arrival.sum()) * env.num_agents,
                           wall)
 
 

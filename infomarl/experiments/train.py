@@ -399,7 +399,7 @@ def load_policy(checkpoint):
 
     Returns:
         ``(policy, config, header)``: the :class:`~infomarl.policies.vm3ac.Policy` of every
-        seed stacked on a leading axis (``jax.tree.map(lambda x: x[s], policy)`` is seed
+        seed stacked on a leading axis (``infomarl.tree.take(policy, s)`` is seed
         ``s``), the :class:`~infomarl.policies.vm3ac.VM3ACConfig`, and the JSON header
         (``header["spec"]`` describes the training env, ``header["seeds"]`` the seeds).
 

@@ -30,6 +30,7 @@ from infomarl._validation import as_float_array, check_finite, check_positive_in
 from infomarl.inference.belief import ParticleBelief
 from infomarl.inference.particle_filter import from_unconstrained, to_unconstrained
 from infomarl.plumes.source import PARAM_NAMES, Scenario, SourceParams, SourcePrior
+from infomarl.tree import take
 from infomarl.types import Array, ArrayLike, PRNGKey
 
 __all__ = ["ConsensusResult", "consensus_monte_carlo", "combine_subposteriors",
@@ -144,7 +145,7 @@ def _nuts_one(key, xy, y, mask, *, model, num_warmup, num_samples, target_accept
     # One scan over warmup and sampling (the NUTS step is traced and compiled once; the kernel
     # adapts while ``state.i < num_warmup``); the warmup part of the trace is dropped.
     state, (z, diverging) = jax.lax.scan(step, state, length=num_warmup + num_samples)
-    z = jax.tree.map(lambda v: v[num_warmup:], z)
+    z = take(z, slice(num_warmup, None))
     diverging = diverging[num_warmup:]
     constrained = jax.vmap(postprocess_fn_gen(*args))(z)
     return ({n: constrained[n] for n in PARAM_NAMES}, diverging,

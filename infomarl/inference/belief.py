@@ -20,6 +20,7 @@ from infomarl._validation import (
 )
 from infomarl.inference.resampling import get_resampler
 from infomarl.plumes.source import PARAM_NAMES, Scenario, SourceParams
+from infomarl.tree import take
 from infomarl.types import Array, ArrayLike, PRNGKey
 
 __all__ = ["ParticleBelief", "MeasurementLog"]
@@ -142,7 +143,7 @@ class ParticleBelief(eqx.Module):
         n = self.num_particles if num_samples is None else check_positive_int(
             "num_samples", num_samples)
         idx = resampler(key, self.weights(), n)
-        particles = jax.tree.map(lambda v: v[idx], self.particles)
+        particles = take(self.particles, idx)
         return ParticleBelief(particles, jnp.full((n,), -np.log(n), self.log_weights.dtype))
 
 

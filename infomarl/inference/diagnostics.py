@@ -9,12 +9,12 @@ from __future__ import annotations
 import importlib.metadata
 from collections.abc import Mapping
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from infomarl.inference.belief import ParticleBelief
 from infomarl.plumes.source import PARAM_NAMES, SourceParams
+from infomarl.tree import take
 from infomarl.types import PRNGKey
 
 __all__ = ["to_inference_data", "summary", "rhat", "ess", "ARVIZ_MAJOR"]
@@ -66,7 +66,7 @@ def to_inference_data(data, key: PRNGKey | None = None):
             else:
                 idx = np.searchsorted(np.cumsum(w), (np.arange(n) + 0.5) / n)
                 idx = np.minimum(idx, n - 1)
-                data = ParticleBelief(jax.tree.map(lambda v: v[idx], data.particles),
+                data = ParticleBelief(take(data.particles, idx),
                                       jnp.full((n,), -np.log(n)))
             stats = {"ess_weights": np.full((1, n), float(1.0 / np.sum(w**2)))}
         samples = {name: np.asarray(v)[None, :] for name, v in

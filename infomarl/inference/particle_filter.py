@@ -34,6 +34,7 @@ from infomarl._validation import check_positive_int, is_concrete
 from infomarl.inference.belief import MeasurementLog, ParticleBelief
 from infomarl.inference.resampling import get_resampler
 from infomarl.plumes.source import Scenario, SourceParams, SourcePrior
+from infomarl.tree import take
 from infomarl.types import Array, ArrayLike, PRNGKey
 
 __all__ = [
@@ -727,7 +728,7 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
             factor = tuple(add(f) for f in factor)
         new, info = team_step(add(key), jax.tree.map(add, state), scenario, add(xy), add(y),
                               add(valid), factor)
-        return jax.tree.map(lambda v: v[0], new), jax.tree.map(lambda v: v[0], info)
+        return take(new, 0), take(info, 0)
 
     return FilterKernel(step, team_step)
 

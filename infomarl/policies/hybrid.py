@@ -242,7 +242,7 @@ class HybridPlumeSearch(MultiAgentEnv):
     def reset(self, key: PRNGKey, source=None):
         """Start an episode of the base env; returns ``(obs, state)``."""
         _, base = self.base.reset(key, source)
-        a = self.base.n_agents
+        a = self.base.num_agents
         dtype = base.positions.dtype
         zeros = jnp.zeros(a, dtype)
         state = HybridState(base, jnp.full(a, -1, jnp.int32), zeros, zeros, zeros,
@@ -274,7 +274,7 @@ class HybridPlumeSearch(MultiAgentEnv):
         """
         moves, transmit, active = decision_masks(decisions)
         key_plan, key_step = jax.random.split(key)
-        a = self.base.n_agents
+        a = self.base.num_agents
         eye = jnp.eye(a, dtype=bool)
         # What an agent can hear this step: a teammate that transmits, while both are up.
         heard = base.links & ((transmit & active)[None, :] | eye) & active[:, None]
@@ -348,7 +348,7 @@ class HybridPlumeSearch(MultiAgentEnv):
         h = normalized_entropy(covs, *self._entropy_bounds())
         trace = jnp.log10(covs[:, 0, 0] + covs[:, 1, 1] + 1e-9)
         ess = jax.vmap(lambda b: b.ess())(views.belief) / self.base.num_particles
-        a = self.base.n_agents
+        a = self.base.num_agents
         links = jnp.sum(views.links & ~jnp.eye(a, dtype=bool), axis=1) / max(a - 1, 1)
         left = 1.0 - views.time / self.base.max_steps
         prev = jax.nn.one_hot(state.decision, len(DECISIONS))  # -1 -> all zeros

@@ -223,7 +223,7 @@ def _sequential(score_fn, higher_is_better: bool = True, alone_fn=None):
 
     def act(key, env: SourceSeeking, views: SeekingView) -> Array:
         _check_env(env)
-        a = env.n_agents
+        a = env.num_agents
         chosen = jnp.zeros((a, env.dims), jnp.int32)
         actions = []
         for i in range(a):
@@ -301,7 +301,7 @@ def random_walk() -> SeekingHeuristic:
 
     def act(key, env: SourceSeeking, views: SeekingView) -> Array:
         _check_env(env)
-        keys = jax.random.split(key, env.n_agents)
+        keys = jax.random.split(key, env.num_agents)
 
         def one(k, cell):
             _, valid = _candidates(env, cell)

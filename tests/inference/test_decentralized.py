@@ -14,6 +14,7 @@ from infomarl.inference import decentralized as dc
 from infomarl.inference import particle_filter as pf
 from infomarl.inference.belief import ParticleBelief
 from infomarl.plumes import GaussianPlume, GaussianSensor, Scenario, SourceParams, SourcePrior
+from infomarl.tree import take
 from tests.inference._models import LinearRatePlume
 
 PRIOR = SourcePrior(((0.0, 100.0), (0.0, 100.0)), log_rate_mean=0.5, log_rate_std=1.0)
@@ -204,8 +205,8 @@ def test_message_loss_and_failed_agents():
     np.testing.assert_array_equal(team.filters.log.count, [0, 0, 3 * steps, 3 * steps,
                                                            3 * steps])
     np.testing.assert_array_equal(infos[-1].messages, [0, 0, 2, 2, 2])
-    for got, want in zip(jax.tree.leaves(jax.tree.map(lambda v: v[:2], team.filters)),
-                         jax.tree.leaves(jax.tree.map(lambda v: v[:2], start.filters)),
+    for got, want in zip(jax.tree.leaves(take(team.filters, slice(0, 2))),
+                         jax.tree.leaves(take(start.filters, slice(0, 2))),
                          strict=True):
         np.testing.assert_array_equal(got, want)  # failed agents are frozen
 

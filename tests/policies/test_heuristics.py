@@ -11,6 +11,7 @@ from infomarl.plumes import SourceParams
 from infomarl.plumes.scenarios import default_scenario
 from infomarl.policies import cost_weight_motion, info_gain_motion, random_motion
 from infomarl.policies.heuristics import Plan, check_plan, null_position, per_agent, planner
+from infomarl.tree import take
 
 SCENARIO = default_scenario()
 
@@ -48,7 +49,7 @@ def test_info_heuristic_heads_for_where_the_belief_says_the_plume_is():
                                          jax.random.normal(jax.random.key(3), (n,)) * 2.0,
                                          jnp.full(n, 0.5)), jnp.zeros(n))
     state = state._replace(filters=state.filters._replace(
-        belief=jax.tree.map(lambda v: v[None], belief)))
+        belief=take(belief, None)))
     a = int(info_gain_motion(horizon=5.0).act(jax.random.key(0), env.agent_views(state))[0])
     assert MOVES[a][1] < 0, f"moved {MOVES[a]}"
 
@@ -58,7 +59,7 @@ def test_cost_heuristic_heads_for_the_estimate():
     belief = ParticleBelief(SourceParams(jnp.full(8, 10.0), jnp.full(8, 10.0), jnp.zeros(8)),
                             jnp.zeros(8))
     state = state._replace(filters=state.filters._replace(
-        belief=jax.tree.map(lambda v: v[None], belief)))
+        belief=take(belief, None)))
     a = int(cost_weight_motion().act(jax.random.key(0), env.agent_views(state))[0])
     np.testing.assert_allclose(MOVES[a], [-np.sqrt(0.5), -np.sqrt(0.5)], atol=1e-6)
 

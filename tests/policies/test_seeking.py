@@ -10,6 +10,7 @@ import pytest
 
 from infomarl.envs.source_seeking import SourceSeeking, grid_moves
 from infomarl.inference.grid import GridBelief, HitModel
+from infomarl.tree import take
 
 # ``infomarl.policies.seeking`` the attribute is the re-exported function; the module:
 it = importlib.import_module("infomarl.policies.seeking")
@@ -106,7 +107,7 @@ def test_team_chooses_jointly(model):
     acts = np.asarray(_act(it.infotaxis(), env)(jax.random.key(5), views))
     assert acts[0] != acts[1]  # same start cell: the second agent does not follow the first
     # Agent 1's move maximizes the joint EIG given agent 0's announced cell.
-    b0 = jax.tree.map(lambda v: v[0], views.belief)
+    b0 = take(views.belief, 0)
     moves = grid_moves(2)
     first = np.array([9, 9]) + moves[acts[0]]
     sets = jnp.asarray(np.stack([np.stack([first, np.array([9, 9]) + m]) for m in moves]))

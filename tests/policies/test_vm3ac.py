@@ -9,13 +9,14 @@ import pytest
 from infomarl.envs import MatrixGame
 from infomarl.policies import vm3ac
 from infomarl.policies.vm3ac import VM3ACConfig
+from infomarl.tree import take
 
 TINY = dict(num_envs=2, steps_per_chunk=4, batch_size=8, buffer_size=64, learning_starts=8,
             hidden=(8,), latent_dim=2)
 
 
 def _member(tree, s):
-    return jax.tree.map(lambda x: x[s], tree)
+    return take(tree, s)
 
 
 def test_smoke_plume_search():

@@ -18,13 +18,14 @@ from infomarl.inference.information import action_mutual_information
 from infomarl.policies import vm3ac
 from infomarl.policies.vm3ac import losses as L
 from infomarl.policies.vm3ac.policy import Sample
+from infomarl.tree import take
 
 N, A, LATENTS = 2, 3, 4
 
 
 def _member(module, k):
     """The ``k``-th network of a stacked (vmapped) ensemble."""
-    return jax.tree.map(lambda x: x[k], module)
+    return take(module, k)
 
 
 @eqx.filter_jit
