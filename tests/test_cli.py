@@ -15,6 +15,7 @@ def test_version(capsys):
     assert __version__ in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_demo_writes_png_and_summary(tmp_path, capsys):
     assert main(["demo", "--steps", "30", "--particles", "300", "--out", str(tmp_path),
                  "--no-progress"]) == 0
@@ -36,6 +37,7 @@ def test_bad_arguments_exit_with_usage(argv):
     assert exc.value.code == 2
 
 
+@pytest.mark.slow
 def test_train_on_mpe2_then_evaluate_on_jaxmarl(tmp_path, capfd):
     """MASAC through the host loop on mpe2 (from_pettingzoo); the policy evaluates on
     JaxMARL's MPE, which has the same spaces. (capfd: an imported library rebinds

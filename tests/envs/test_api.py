@@ -41,7 +41,13 @@ def _sample_actions(env, key):
     return {a: env.action_space(a).sample(k) for a, k in zip(env.agents, keys, strict=True)}
 
 
-@pytest.mark.parametrize("name", list(ENVS))
+# The matrix game keeps the conformance check in the quick set; the others compile a whole
+# env step (filters, planners, MPE) and run with the slow set.
+QUICK = ("matrix_game",)
+
+
+@pytest.mark.parametrize("name", [n if n in QUICK else pytest.param(n, marks=pytest.mark.slow)
+                                  for n in ENVS])
 def test_functional_multi_agent_api(name):
     env = ENVS[name]()
     agents = tuple(env.agents)

@@ -23,6 +23,7 @@ def west(env):
     return {a: jnp.int32(5) for a in env.agents}  # MOVES[5] = (-1, 0)
 
 
+@pytest.mark.slow
 def test_reset_and_spaces():
     env = small_env()
     obs, state = env.reset(jax.random.key(0))
@@ -37,6 +38,7 @@ def test_reset_and_spaces():
         env.action_space("agent_9")
 
 
+@pytest.mark.slow
 def test_step_moves_senses_and_updates_beliefs():
     env = small_env(max_steps=10)
     obs, state = env.reset(jax.random.key(0))
@@ -55,6 +57,7 @@ def test_step_moves_senses_and_updates_beliefs():
 
 @pytest.mark.parametrize(("mode", "counts", "messages"),
                          [("none", [1, 1, 1], [0, 0, 0]), ("full", [3, 3, 3], [2, 2, 2])])
+@pytest.mark.slow
 def test_communication_modes(mode, counts, messages):
     env = small_env(communication=mode)
     _, state = env.reset(jax.random.key(0))
@@ -72,6 +75,7 @@ def test_range_communication_follows_distance():
     np.testing.assert_array_equal(lossy.adjacency(jax.random.key(0), start), np.eye(3))
 
 
+@pytest.mark.slow
 def test_edges_clamp_positions():
     env = small_env(start=jnp.array([[0.5, 50.0], [50.0, 99.5], [50, 50]]))
     _, state = env.reset(jax.random.key(0))
@@ -90,6 +94,7 @@ def test_automatic_reset_at_max_steps():
     assert bool(dones["__all__"]) and int(state.step) == 0
 
 
+@pytest.mark.slow
 def test_vmap_over_a_batch_of_envs_and_continuous_actions():
     env = small_env(action_mode="continuous", num_particles=32)
     keys = jax.random.split(jax.random.key(0), 4)
@@ -119,6 +124,7 @@ def test_bad_configuration_raises():
         PlumeSearch("scenario", 2, 5)
 
 
+@pytest.mark.slow
 def test_bad_actions_raise():
     env = small_env()
     _, state = env.reset(jax.random.key(0))
@@ -132,6 +138,7 @@ def test_bad_actions_raise():
         jax.block_until_ready(jax.jit(lambda s, a: env.step(jax.random.key(1), s, a))(state, bad))
 
 
+@pytest.mark.slow
 def test_pettingzoo_api_and_multi_step_determinism():
     env = small_env(max_steps=8)
     parallel_api_test(to_pettingzoo(env), num_cycles=20)
@@ -198,6 +205,7 @@ def test_views_of_another_envs_state_raise():
         small_env().agent_views({"positions": 1})
 
 
+@pytest.mark.slow
 def test_step_controls_transmit_and_active():
     env = small_env()
     _, state = env.reset(jax.random.key(0))
@@ -225,6 +233,7 @@ def test_start_layouts(start):
         np.testing.assert_allclose(pos[:, 1], 5.0, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_sparse_scenario_readings_are_mostly_background():
     named = get_scenario("sparse")
     env = PlumeSearch(named.scenario, 5, 60, num_particles=16, belief_updates=False,

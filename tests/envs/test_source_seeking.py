@@ -73,6 +73,7 @@ def test_arrival_moves_and_walls(model):
     np.testing.assert_array_equal(grid_moves(3)[5], [0, 0, 1])
 
 
+@pytest.mark.slow
 def test_team_sharing_and_api(model):
     env = SourceSeeking(model, num_agents=2)
     obs, state = env.reset(jax.random.key(7))

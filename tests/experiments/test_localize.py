@@ -9,6 +9,7 @@ import pytest
 from infomarl.cli import main
 
 
+@pytest.mark.slow
 def test_localize_writes_figure_and_summary(tmp_path, capsys):
     out = tmp_path / "res"
     assert main(["localize", "--agents", "2", "--steps", "6", "--particles", "64",
@@ -30,6 +31,7 @@ def test_localize_writes_figure_and_summary(tmp_path, capsys):
     assert np.isfinite(info["final_entropy_nats"]) and info["density_at_source_per_m2"] >= 0
 
 
+@pytest.mark.slow
 def test_run_policy_runs_exactly_the_steps_asked(tmp_path):
     from infomarl.experiments.localize import make_env, run_policy, sample_release
     from infomarl.plumes.scenarios import get_scenario

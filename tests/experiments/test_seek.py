@@ -32,6 +32,7 @@ def env():
 
 @pytest.mark.parametrize("policy", [
     "infotaxis", pytest.param("space_aware_infotaxis", marks=pytest.mark.slow)])
+@pytest.mark.slow
 def test_arrival_times_agree_with_otto(env, policy):
     # 300 episodes: our standard error ~0.65, OTTO's 0.7; the means must agree within 3
     # combined standard errors (a 0.3% false-alarm rate for a correct model). The >= 1000
@@ -68,6 +69,7 @@ def test_summarize_standard_errors():
     assert s["median_se"] > 0 and s["p95_se"] >= 0
 
 
+@pytest.mark.slow
 def test_cli_seek_writes_summary_and_figure(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["seek", "--lambda-over-dx", "1", "--policy", "greedy", "--episodes", "6",

@@ -3,6 +3,8 @@
 import subprocess
 import sys
 
+import pytest
+
 SCRIPT = """
 import arviz  # first: with arviz >= 1 this makes numpyro a lazy module
 import jax, jax.numpy as jnp
@@ -16,6 +18,7 @@ print("ok")
 """
 
 
+@pytest.mark.slow
 def test_arviz_first_then_nuts():
     out = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True,
                          timeout=300, env={"JAX_PLATFORMS": "cpu", **__import__("os").environ})

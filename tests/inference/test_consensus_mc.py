@@ -63,6 +63,7 @@ def _closed_form(xy, y, mask, sigma=0.5):
     return cov @ design.T @ obs / sigma**2, np.sqrt(np.diag(cov))
 
 
+@pytest.mark.slow
 def test_reference_nuts_is_the_closed_form(gaussian_case):
     _, xy, y, mask, ref, ref_ess, _ = gaussian_case
     mean, sd = _closed_form(xy, y, mask)
@@ -111,6 +112,7 @@ def _split(xy, y):
     return [(xy[a], y[a], jnp.ones(y.shape[1], bool)) for a in range(xy.shape[0])]
 
 
+@pytest.mark.slow
 def test_tempered_subposteriors_multiply_to_the_posterior():
     scenario = Scenario(LinearPositionPlume(), GaussianSensor(sigma=0.5), PRIOR)
     xy = jax.random.uniform(jax.random.key(7), (3, 5, 2), minval=0.5, maxval=2.0)
@@ -145,6 +147,7 @@ def test_tempered_subposteriors_multiply_to_the_posterior():
     assert abs(gap[0] - gap[1]) > 3
 
 
+@pytest.mark.slow
 def test_masked_slots_do_not_count():
     scenario = Scenario(LinearPositionPlume(), GaussianSensor(sigma=0.5), PRIOR)
     xy = jax.random.uniform(jax.random.key(9), (6, 2), minval=0.5, maxval=2.0)
@@ -163,6 +166,7 @@ def test_masked_slots_do_not_count():
         np.testing.assert_allclose(float(g_pad[n]), float(g[n]), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("diagonal", [False, True])
 def test_combination_rules_on_exact_gaussian_draws(diagonal):
     """Known Gaussian subposteriors in theta: the product's moments are exact (for
@@ -194,6 +198,7 @@ def test_combination_rules_on_exact_gaussian_draws(diagonal):
 
 
 # -- the documented failure: ring-shaped (range-only) subposteriors ------------------------------
+@pytest.mark.slow
 def test_consensus_fails_on_ring_subposteriors():
     """Three agents, each measuring the range to the source from one spot: the rings intersect
     at the source, but the Gaussian rule averages the ring centres (the agents' positions)."""

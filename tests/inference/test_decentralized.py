@@ -114,6 +114,7 @@ def test_schemes_reject_bad_input():
 
 
 # -- measurement sharing ----------------------------------------------------------------------
+@pytest.mark.slow
 def test_sharing_on_complete_graph_is_the_centralized_filter():
     sc = plume_scenario()
     a, n, steps = 4, 256, 6
@@ -152,6 +153,7 @@ def test_sharing_on_complete_graph_is_the_centralized_filter():
         assert np.linalg.norm(mean[:2] - np.asarray(s.belief.mean())[:2]) < 0.5
 
 
+@pytest.mark.slow
 def test_relay_assimilates_each_measurement_once():
     sc = plume_scenario()
     a, steps = 4, 6
@@ -178,6 +180,7 @@ def test_relay_assimilates_each_measurement_once():
     np.testing.assert_array_equal(infos[-1].assimilated, a)
 
 
+@pytest.mark.slow
 def test_bounded_batch_queues_and_drops_the_overflow():
     sc = plume_scenario()
     a, steps = 4, 5
@@ -189,6 +192,7 @@ def test_bounded_batch_queues_and_drops_the_overflow():
     assert int(team.filters.log.count[0]) == 2 * steps
 
 
+@pytest.mark.slow
 def test_message_loss_and_failed_agents():
     sc = plume_scenario()
     a, steps = 5, 4
@@ -243,6 +247,7 @@ def test_faults_survivors_still_localize():
 
 
 # -- likelihood consensus ---------------------------------------------------------------------
+@pytest.mark.slow
 def test_fit_log_likelihood_recovers_a_quadratic_and_projects_convex_parts():
     key = jax.random.key(0)
     params = PRIOR.sample(key, 500)
@@ -258,6 +263,7 @@ def test_fit_log_likelihood_recovers_a_quadratic_and_projects_convex_parts():
     assert np.all(np.linalg.eigvalsh(h) <= 1e-5)
 
 
+@pytest.mark.slow
 def test_likelihood_consensus_converges_to_the_centralized_posterior():
     sc = linear_scenario()
     a, n, steps = 6, 2000, 5
@@ -304,6 +310,7 @@ def test_init_team_shared_seed():
     assert same.log.capacity == 4 and same.belief.log_weights.shape == (3, 16)
 
 
+@pytest.mark.slow
 def test_gossip_and_metropolis_weights():
     links = dc.sample_links(jax.random.key(0), dc.ring_graph(7, 0.2), symmetric=True)
     w = dc.metropolis_weights(links)
@@ -316,6 +323,7 @@ def test_gossip_and_metropolis_weights():
 
 
 # -- agreement --------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_agreement_measures():
     key_a, key_b = jax.random.split(jax.random.key(0))
     scale = jnp.array([2.0, 3.0, 0.2])
@@ -385,6 +393,7 @@ SHARDED_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_sharded_team_step_equals_single_device():
     """Four forced host devices: the sharded steps give the single-device result.
 

@@ -215,7 +215,8 @@ def test_hit_eig_equals_the_exact_sum():
 
 
 @pytest.mark.parametrize("sensor", [
-    PoissonSensor(dt=2.0), pytest.param(ThresholdSensor(threshold=0.05), marks=pytest.mark.slow)],
+    pytest.param(PoissonSensor(dt=2.0), marks=pytest.mark.slow),
+    pytest.param(ThresholdSensor(threshold=0.05), marks=pytest.mark.slow)],
     ids=["poisson", "threshold"])
 def test_scenario_eig_equals_particle_exact_and_mc(sensor):
     sc = _scenario(sensor)

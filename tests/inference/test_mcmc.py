@@ -26,6 +26,7 @@ def linear_run():
     return scenario, xy, y, belief, idata, result.diagnostics
 
 
+@pytest.mark.slow
 def test_nuts_reports_its_diagnostics(linear_run):
     *_, idata, d = linear_run
     # A 1-D Gaussian posterior (x, y flat in a box): no divergences, R-hat ~ 1.

@@ -6,6 +6,7 @@ derandomized; the benchmark ``benchmarks/particle_filter.py nonan`` runs many mo
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -53,6 +54,7 @@ def check_finite(state, info):
     offset=st.sampled_from(OFFSETS),
     values=st.lists(st.integers(0, 3), min_size=3, max_size=3),
 )
+@pytest.mark.slow
 def test_filter_stays_finite(sensor, wind_speed, wind_direction, heights, log_rate_mean,
                              offset, values):
     model, extremes = SENSORS[sensor]

@@ -37,7 +37,7 @@ def conjugate_posterior(c, y, sigma, m0, s0):
     return mean, 1.0 / precision
 
 
-@pytest.mark.parametrize("move", ["rwmh", "hmc"])
+@pytest.mark.parametrize("move", ["rwmh", pytest.param("hmc", marks=pytest.mark.slow)])
 def test_linear_gaussian_matches_closed_form(move):
     scenario = linear_scenario(sigma=0.5)
     rng = np.random.default_rng(0)
@@ -82,6 +82,7 @@ def simulated_release(num, seed=11):
     return scenario, truth, xy, y
 
 
+@pytest.mark.slow
 def test_plume_posterior_agrees_with_nuts():
     scenario, truth, xy, y = simulated_release(40)
     state = pf.init(jax.random.key(0), scenario, 4000, capacity=40)
@@ -116,6 +117,7 @@ def _grid_log_evidence(scenario, xy, y, centre, half_width, n=(120, 120, 60)):
     return top + np.log(np.sum(np.exp(lj - top)) * cell)
 
 
+@pytest.mark.slow
 def test_static_parameters_do_not_degenerate_and_evidence_matches_grid():
     scenario = plume_scenario()
     truth = SourceParams(jnp.array(30.0), jnp.array(50.0), jnp.array(0.5))
@@ -139,6 +141,7 @@ def test_static_parameters_do_not_degenerate_and_evidence_matches_grid():
     assert abs(float(state.log_evidence) - log_z) < 1.0
 
 
+@pytest.mark.slow
 def test_same_key_is_bit_identical_and_jit_matches_eager():
     # Informative measurements (sigma = 0.1 on a linear signal) so every step resamples and
     # moves: the comparison covers tempering, resampling and MCMC, not just reweighting.
@@ -166,6 +169,7 @@ def test_same_key_is_bit_identical_and_jit_matches_eager():
     np.testing.assert_allclose(eager.log_evidence, a.log_evidence, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_update_equals_run_and_does_not_recompile():
     scenario, _, xy, y = simulated_release(8)
     state0 = pf.init(jax.random.key(0), scenario, 300, capacity=8)
@@ -181,6 +185,7 @@ def test_update_equals_run_and_does_not_recompile():
                                                               xy, y)[0].belief.array()[:5])
 
 
+@pytest.mark.slow
 def test_vmap_over_a_team_of_filters():
     scenario, _, xy, y = simulated_release(8)
     a = 3
@@ -198,6 +203,7 @@ def test_vmap_over_a_team_of_filters():
                                    atol=1e-5)
 
 
+@pytest.mark.slow
 def test_zero_likelihood_outlier_is_rejected_without_nan():
     # Poisson counts without background: a hit far upwind of every particle is impossible.
     scenario = Scenario(GaussianPlume(wind_speed=3.0), PoissonSensor(dt=1.0, background=0.0),
@@ -213,6 +219,7 @@ def test_zero_likelihood_outlier_is_rejected_without_nan():
     assert not bool(info.outlier) and int(new.log.count) == 1
 
 
+@pytest.mark.slow
 def test_log_overflow_is_reported_and_window_slides():
     scenario = linear_scenario()
     state = pf.init(jax.random.key(0), scenario, 64, capacity=3)
@@ -292,6 +299,7 @@ def test_unconstrained_roundtrip():
     np.testing.assert_allclose(back.stack(), p.stack(), rtol=1e-4, atol=1e-3)
 
 
+@pytest.mark.slow
 def test_filter_options_are_the_one_way_options_travel():
     scenario = linear_scenario(sigma=0.1)
     opts = pf.FilterOptions(num_mcmc_steps=3, max_mcmc_steps=None, resampling="stratified")
@@ -338,6 +346,7 @@ def test_filter_options_validate_on_construction(kwargs, match):
         pf.FilterOptions(**kwargs)
 
 
+@pytest.mark.slow
 def test_adaptive_mcmc_steps_stop_between_the_bounds():
     # After the minimum of 2 steps, moves continue while the cloud's mean squared jump still
     # grows by > 10 % per step. RWMH jumps grow like a diffusion (~ linearly in the step count,
@@ -354,6 +363,7 @@ def test_adaptive_mcmc_steps_stop_between_the_bounds():
     assert 2 * moves <= steps < 40 * moves
 
 
+@pytest.mark.slow
 def test_batch_of_measurements_with_valid_mask():
     scenario, _, xy, y = simulated_release(8)
     state = pf.init(jax.random.key(0), scenario, 300, capacity=8)
@@ -374,6 +384,7 @@ def test_batch_of_measurements_with_valid_mask():
         pf.update(jax.random.key(1), state, scenario, xy[:2], y[:2], jnp.array([True]))
 
 
+@pytest.mark.slow
 def test_team_kernel_equals_vmapped_kernel():
     scenario = linear_scenario(sigma=0.1)
     a = 3
@@ -392,6 +403,7 @@ def test_team_kernel_equals_vmapped_kernel():
     np.testing.assert_allclose(team.log_evidence, single.log_evidence, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_team_kernel_compacts_moves_without_changing_results():
     """Teams of >= 16 run moves only for the filters that need them (a gather into the
     smallest of A/4, A/2, A); each filter's result equals the uncompacted kernel's (two

@@ -25,6 +25,7 @@ def env_and_state(start, num_particles=256):
 
 @pytest.mark.parametrize("policy", [info_gain_motion(), cost_weight_motion(), random_motion()],
                          ids=lambda p: p.name)
+@pytest.mark.slow
 def test_actions_are_valid_and_deterministic(policy):
     env, state = env_and_state([[80.0, 50.0], [60.0, 20.0]])
     act = jax.jit(lambda k, s: policy.act(k, env.agent_views(s)))
@@ -34,12 +35,14 @@ def test_actions_are_valid_and_deterministic(policy):
     np.testing.assert_array_equal(a, act(jax.random.key(1), state))
 
 
+@pytest.mark.slow
 def test_a_prohibitive_cost_keeps_the_info_agent_still():
     env, state = env_and_state([[80.0, 50.0]])
     a = info_gain_motion(cost_weight=1e6).act(jax.random.key(0), env.agent_views(state))
     assert int(a[0]) == 0
 
 
+@pytest.mark.slow
 def test_info_heuristic_heads_for_where_the_belief_says_the_plume_is():
     # The belief: a source certainly at (30, 50). An agent at (60, 60), downwind (wind +x)
     # and 10 m crosswind of the plume's axis, should move towards the axis (south), not away.
@@ -112,6 +115,7 @@ def full_team():
     return stepped_state()
 
 
+@pytest.mark.slow
 def test_with_full_links_agents_coordinate_and_announcements_are_messages(full_team):
     env, state = full_team
     views = env.agent_views(state)
@@ -131,6 +135,7 @@ def test_with_full_links_agents_coordinate_and_announcements_are_messages(full_t
 
 @pytest.mark.parametrize("kwargs", [{"communication": "none"}, {"message_loss": 1.0}],
                          ids=["no-communication", "all-messages-lost"])
+@pytest.mark.slow
 def test_without_delivered_messages_agents_plan_alone(kwargs):
     env, state = stepped_state(**kwargs)
     views = env.agent_views(state)

@@ -40,6 +40,7 @@ def reset(env=ENV):
     return env.reset(jax.random.key(0), SOURCE)
 
 
+@pytest.mark.slow
 def test_spaces_and_observations():
     obs, state = reset()
     assert ENV.action_space("agent_0").n == 4 and ENV.num_macro_steps == 2
@@ -50,6 +51,7 @@ def test_spaces_and_observations():
     np.testing.assert_array_equal(obs["agent_0"][-4:], 0.0)  # no decision yet
 
 
+@pytest.mark.slow
 def test_quiet_moves_senses_and_sends_nothing():
     _, state = reset()
     decisions = jnp.array([QUIET, COMMUNICATE, COMMUNICATE])
@@ -72,6 +74,7 @@ def test_without_communicate_no_filter_receives_a_teammates_measurement():
         np.testing.assert_array_equal(new.base.heard_target, state.base.heard_target)
 
 
+@pytest.mark.slow
 def test_communicate_without_neighbours_in_range_sends_nothing():
     far = jnp.array([[5.0, 5.0], [50.0, 95.0], [95.0, 5.0]])
     env = make_env(communication="range", comm_range=10.0, start=far)
@@ -82,6 +85,7 @@ def test_communicate_without_neighbours_in_range_sends_nothing():
     np.testing.assert_array_equal(new.base.filters.log.count, [5, 5, 5])
 
 
+@pytest.mark.slow
 def test_macro_step_accounting_equals_the_sums_of_the_base_steps():
     _, state = reset()
     decisions = jnp.array([COMMUNICATE, FOLLOW, HOLD])

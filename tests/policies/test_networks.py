@@ -26,6 +26,7 @@ def test_mlp_is_an_equinox_mlp_and_matches_a_hand_forward_pass(key):
     assert all(isinstance(leaf, jax.Array) for leaf in jax.tree.leaves(net))
 
 
+@pytest.mark.slow
 def test_actor_heads(key):
     disc = Actor(5, 3, 4, True, (8,), key=key)
     assert disc(jnp.ones(5), jnp.zeros(3)).shape == (4,)
@@ -47,6 +48,7 @@ def test_latent_moves_the_logits_through_its_head(key):
     assert jnp.allclose(actor(jnp.ones(2), z), actor.latent_head[:, 1], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_critic_and_variational_q(key):
     critic = Critic(6, 4, (8, 8), key=key)
     assert critic(jnp.ones(6), jnp.ones(4)).shape == ()
@@ -57,6 +59,7 @@ def test_critic_and_variational_q(key):
     assert mean.shape == log_std.shape == (2,)
 
 
+@pytest.mark.slow
 def test_vmap_builds_an_ensemble(key):
     actors = eqx.filter_vmap(lambda k: Actor(2, 1, 3, True, (4,), key=k))(
         jax.random.split(key, 3))

@@ -84,6 +84,7 @@ def test_lone_agent_fast_paths_equal_the_general_scores(model, belief, cell):
     np.testing.assert_allclose(np.asarray(general_sa)[inside], want, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_infotaxis_minimizes_expected_entropy_with_otto_tie_break(model, belief):
     env = SourceSeeking(model)
     pol = _act(it.infotaxis(), env)
@@ -117,6 +118,7 @@ def test_team_chooses_jointly(model):
     assert it.announcement_messages(np.eye(3, dtype=bool)) == 0
 
 
+@pytest.mark.slow
 def test_random_walk_and_greedy_stay_on_the_grid(model):
     env = SourceSeeking(model)
     _, state = env.reset(jax.random.key(6))

@@ -19,6 +19,7 @@ def _member(tree, s):
     return take(tree, s)
 
 
+@pytest.mark.slow
 def test_smoke_plume_search():
     from infomarl.envs import PlumeSearch
     from infomarl.experiments.demo import default_scenario
@@ -33,6 +34,7 @@ def test_smoke_plume_search():
     assert float(state.params.policy.has_best) == 1.0  # z* chosen at the end
 
 
+@pytest.mark.slow
 def test_smoke_jaxmarl_mpe():
     import jaxmarl
 

@@ -104,6 +104,7 @@ def test_rest_inputs_zero_the_own_slot():
     np.testing.assert_array_equal(rest[2], [1, 0, 0, 1, 0, 0])
 
 
+@pytest.mark.slow
 def test_critic_and_variational_losses_by_hand(disc):
     _, params = disc
     state = jax.random.normal(jax.random.key(1), (3, 2))
@@ -125,6 +126,7 @@ def test_critic_and_variational_losses_by_hand(disc):
                       rtol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("bound", ["paper", "marginal"])
 def test_actor_loss_discrete_by_hand(disc, bound):
     _, params = disc
@@ -167,6 +169,7 @@ def test_actor_loss_discrete_by_hand(disc, bound):
     assert np.isclose(loss, total / 2, rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_actor_loss_continuous_marginal_by_hand(cont):
     _, params = cont
     alpha, beta, d = 0.2, 0.5, 2
@@ -293,6 +296,7 @@ def test_bounds_against_the_exact_mi(disc, seed):
     assert float(L.discrete_latent_mi(jnp.asarray(probs), lw)) == pytest.approx(latent, abs=1e-5)
 
 
+@pytest.mark.slow
 def test_ascending_the_marginal_bound_coordinates_the_paper_bound_does_not(disc):
     """Regulariser only (critics at 0, alpha = 0, beta = 1): 300 Adam steps (lr 0.02) of the
     learner's own actor loss, q refit before each on fresh joint samples (3 Adam steps of the

@@ -35,6 +35,7 @@ def test_action_mi_discrete_plugin():
                                                          num_actions=4), ref, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_action_mi_ksg_gaussian():
     # rho = 0.8: I = -0.5 log(1 - rho^2) = 0.511. KSG at S = 2000, k = 3: s.d. ~ 0.015, bias
     # < 0.01 for Gaussians, so 0.05 is > 3 s.d.

@@ -57,6 +57,7 @@ def test_exact_kl_is_the_discrete_kl():
     np.testing.assert_allclose(reweighted(q, p.log_weights), ref, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_information_gain_equals_the_filters_update_info():
     # A pure reweighting update (no move): the filter's information_gain estimate is exactly
     # the KL between the weightings of the same particles.

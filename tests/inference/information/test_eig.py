@@ -44,6 +44,7 @@ from tests.inference.information._cases import (
 )
 
 
+@pytest.mark.slow
 def test_eig_matches_linear_gaussian_single_and_joint():
     # Belief of N = 4096 prior samples: its EIG is the mutual information of the particle
     # mixture, a contrastive lower bound on the continuous EIG with bias ~ c / N <= 13.25 / 2 /
@@ -117,6 +118,7 @@ def poisson_scenario(dt=50.0):
     return Scenario(plume, PoissonSensor(dt=dt, background=0.01), PRIOR)
 
 
+@pytest.mark.slow
 def test_poisson_exact_matches_monte_carlo_and_tail_bound():
     scenario = poisson_scenario()
     belief = ParticleBelief.from_prior(jax.random.key(0), scenario, 256)

@@ -29,6 +29,7 @@ from tests.inference.information._cases import (
 )
 
 
+@pytest.mark.slow
 def test_linear_gaussian_eig_closed_form():
     np.testing.assert_allclose(linear_gaussian_eig(PRIOR_COV, DESIGN_3X2, 1.0),
                                reference_lg_eig(DESIGN_3X2), rtol=1e-5)
@@ -55,6 +56,7 @@ def test_nmc_eig_matches_linear_gaussian(design):
     assert abs(float(res.eig) - reference_lg_eig(design)) < 3 * float(res.stderr)
 
 
+@pytest.mark.slow
 def test_nmc_eig_of_a_scenario_agrees_with_particle_eig():
     # The same model two ways: nmc_eig on scenario.numpyro_model, and the particle EIG of a
     # belief of prior draws. Both errors are Monte Carlo (the biases c/M and c/N are <= 0.01
