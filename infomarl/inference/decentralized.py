@@ -46,7 +46,12 @@ from jax.sharding import PartitionSpec as P
 
 from infomarl._validation import check_positive_int, is_concrete
 from infomarl.inference import particle_filter
-from infomarl.inference._consensus_mc import ConsensusResult, consensus_monte_carlo
+from infomarl.inference._consensus_mc import (
+    ConsensusResult,
+    combine_subposteriors,
+    consensus_monte_carlo,
+    subposterior_model,
+)
 from infomarl.inference.belief import ParticleBelief
 from infomarl.inference.information import kl_divergence
 from infomarl.inference.particle_filter import FilterState, UpdateInfo
@@ -74,6 +79,8 @@ __all__ = [
     "fit_log_likelihood",
     "NUM_COEFFS",
     "consensus_monte_carlo",
+    "combine_subposteriors",
+    "subposterior_model",
     "ConsensusResult",
     "Agreement",
     "agreement",

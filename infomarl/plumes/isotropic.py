@@ -18,7 +18,7 @@ from infomarl.plumes.base import AbstractPlume
 from infomarl.plumes.source import SourceParams
 from infomarl.types import Array, ArrayLike
 
-__all__ = ["IsotropicPlume", "k0"]
+__all__ = ["IsotropicPlume", "k0", "log_k0"]
 
 # Abramowitz & Stegun 9.8.5, 0 < x <= 2, t = (x / 2)^2, |error| < 1e-8:
 #   K0(x) = -ln(x / 2) I0(x) + sum_k c_k t^k
@@ -54,7 +54,7 @@ def _k0_parts(x: ArrayLike) -> tuple[Array, Array, Array, Array]:
     return small, k0_small, xl, _horner(_K0_LARGE, 2.0 / xl)
 
 
-def _log_k0(x: ArrayLike) -> Array:
+def log_k0(x: ArrayLike) -> Array:
     """Natural log of the modified Bessel function of the second kind ``K0(x)``, ``x > 0``.
 
     Abramowitz & Stegun 9.8.5 (``x <= 2``) and 9.8.6 (``x > 2``, evaluated in log space so it
@@ -78,7 +78,7 @@ def k0(x: ArrayLike) -> Array:
 
     Returns:
         ``K0(x)``, the shape of ``x``; underflows to 0 beyond ``x`` of about 87 in float32
-        (use :func:`_log_k0` for the logarithm).
+        (use :func:`log_k0` for the logarithm).
 
     Example:
         >>> round(float(k0(1.0)), 6)
@@ -189,7 +189,7 @@ class IsotropicPlume(AbstractPlume):
         r = jnp.where(inside, a, jnp.sqrt(jnp.where(inside, 1.0, r2)))
         log_drift = along * self.wind_speed / (2.0 * self.diffusivity)
         if self.dim == 2:
-            log_shape = _log_k0(r / lam) - jnp.log(jnp.log(lam / a))
+            log_shape = log_k0(r / lam) - jnp.log(jnp.log(lam / a))
         else:
             log_shape = jnp.log(a) - jnp.log(r) - r / lam
         return jnp.asarray(params.log_rate) + log_drift + log_shape

@@ -7,12 +7,12 @@ import pytest
 from numpyro.infer.util import log_density, potential_energy
 
 from infomarl.inference import diagnostics
-from infomarl.inference._consensus_mc import (
+from infomarl.inference.belief import ParticleBelief
+from infomarl.inference.decentralized import (
     combine_subposteriors,
     consensus_monte_carlo,
     subposterior_model,
 )
-from infomarl.inference.belief import ParticleBelief
 from infomarl.inference.mcmc import nuts
 from infomarl.inference.particle_filter import from_unconstrained
 from infomarl.plumes import GaussianSensor, Scenario, SourceParams, SourcePrior

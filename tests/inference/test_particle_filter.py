@@ -20,6 +20,17 @@ from tests.inference._models import LinearRatePlume
 
 PRIOR = SourcePrior(((0.0, 100.0), (0.0, 100.0)), log_rate_mean=0.5, log_rate_std=1.0)
 
+#: XLA compilations in this process so far (JAX's public monitoring event; one per compile).
+COMPILES = [0]
+
+
+def _count_compile(event: str, duration: float, **kwargs) -> None:
+    if event == "/jax/core/compile/backend_compile_duration":
+        COMPILES[0] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_count_compile)
+
 
 def linear_scenario(sigma=0.5):
     return Scenario(LinearRatePlume(), GaussianSensor(sigma=sigma), PRIOR)
@@ -177,9 +188,9 @@ def test_update_equals_run_and_does_not_recompile():
     state = state0
     for i in range(8):
         state, _ = pf.update(keys[i], state, scenario, xy[i], y[i])
-    size = pf._jitted_update._cache_size()
+    before = COMPILES[0]
     state, _ = pf.update(keys[0], state, scenario, xy[0], y[0])
-    assert pf._jitted_update._cache_size() == size
+    assert COMPILES[0] == before  # the same shapes compile nothing new
     ran, _ = pf.run(jax.random.key(1), state0, scenario, xy, y)
     np.testing.assert_allclose(ran.belief.array()[:5], pf.run(jax.random.key(1), state0, scenario,
                                                               xy, y)[0].belief.array()[:5])
@@ -315,11 +326,11 @@ def test_filter_options_are_the_one_way_options_travel():
     assert bool(info.resampled)  # the options (stratified, K = 3) are exercised
     assert int(info.num_mcmc_steps) == 3 * int(info.num_moves)
     by_update, _ = pf.update(jax.random.key(1), state, scenario, xy, y, options=opts)
-    size = pf._jitted_update._cache_size()
+    before = COMPILES[0]
     # The keyword form builds equal options: the same compiled program, the same result.
     by_keywords, _ = pf.update(jax.random.key(1), state, scenario, xy, y, num_mcmc_steps=3,
                                max_mcmc_steps=None, resampling="stratified")
-    assert pf._jitted_update._cache_size() == size
+    assert COMPILES[0] == before
     bound = pf.bind(scenario, opts)
     by_bind, _ = jax.jit(bound.step)(jax.random.key(1), bound.init(jax.random.key(0), 200, 4),
                                      xy, y)

@@ -10,7 +10,7 @@ import pytest
 import scipy.special as ss
 
 from infomarl.plumes import IsotropicPlume, SourceParams
-from infomarl.plumes.isotropic import _log_k0, k0
+from infomarl.plumes.isotropic import log_k0, k0
 
 RTOL = 1e-5
 TINY32 = np.finfo(np.float32).tiny  # smallest normal float32, ~1.2e-38
@@ -55,7 +55,7 @@ def test_k0_matches_scipy():
 def test_log_k0_matches_scipy():
     x = f32(np.logspace(-6, 4, 1001))
     want = np.log(ss.k0e(x)) - x
-    got = np.asarray(_log_k0(jnp.asarray(x, jnp.float32)), np.float64)
+    got = np.asarray(log_k0(jnp.asarray(x, jnp.float32)), np.float64)
     # log K0 ~ -x is stored in float32 with absolute spacing ~6e-8 |log K0|, so the error is
     # relative to max(1, |log K0|); 1e-5 of that is the same 1e-5 relative error in K0 for
     # |log K0| <= 1.
@@ -68,14 +68,14 @@ def test_k0_gradient(x):
     """d K0 / dx = -K1(x); d log K0 / dx = -K1 / K0."""
     xf = f32(x)
     np.testing.assert_allclose(jax.grad(k0)(jnp.float32(x)), -ss.k1(xf), rtol=RTOL)
-    np.testing.assert_allclose(jax.grad(_log_k0)(jnp.float32(x)), -ss.k1e(xf) / ss.k0e(xf),
+    np.testing.assert_allclose(jax.grad(log_k0)(jnp.float32(x)), -ss.k1e(xf) / ss.k0e(xf),
                                rtol=RTOL)
 
 
 @pytest.mark.parametrize("x", [1e-30, 1e4, 1e30])
 def test_log_k0_finite_gradient_at_extremes(x):
-    assert np.isfinite(_log_k0(jnp.float32(x)))
-    assert np.isfinite(jax.grad(_log_k0)(jnp.float32(x)))
+    assert np.isfinite(log_k0(jnp.float32(x)))
+    assert np.isfinite(jax.grad(log_k0)(jnp.float32(x)))
 
 
 # ---------------------------------------------------------------------------------------------
