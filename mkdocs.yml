@@ -79,7 +79,11 @@ nav:
       - Quickstart: tutorials/01_quickstart.ipynb
       - Decentralized inference: tutorials/02_decentralized.ipynb
       - Plume models and sensors: tutorials/03_plume_models_and_sensors.ipynb
+      - NUTS and diagnostics: tutorials/04_nuts_and_diagnostics.ipynb
       - Information: tutorials/05_information.ipynb
+      - Your own planner: tutorials/06_custom_planner.ipynb
+      - VM3-AC and MASAC: tutorials/07_vm3ac.ipynb
+      - The hybrid layer: tutorials/08_hybrid.ipynb
   - Benchmarks: benchmarks.md
   - API reference:
       - reference/index.md
