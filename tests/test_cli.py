@@ -24,7 +24,7 @@ def test_demo_writes_png_and_summary(tmp_path, capsys):
     summary = json.loads((tmp_path / "demo.json").read_text())
     assert summary["config"]["num_steps"] == 30
     assert set(summary["posterior_mean"]) == {"x", "y", "log_rate"}
-    assert summary["cumulative_information_gain_nats"] >= 0
+    assert summary["cumulative_information_gain_nats"] > 0  # 30 readings on a sweep
     out = capsys.readouterr().out
     assert "log_rate" in out and "wrote" in out
 

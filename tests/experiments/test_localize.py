@@ -18,8 +18,10 @@ def test_localize_writes_figure_and_summary(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["policies"]) == {"info", "cost", "random"}
     for figures in summary["policies"].values():
-        assert figures["cumulative_information_gain_nats"] >= 0
-        assert figures["distance_travelled_m"] >= 0
+        # The first readings always rule something out, and every policy moves (random
+        # and cost surely; info when a move is worth more than staying).
+        assert figures["cumulative_information_gain_nats"] > 0
+        assert figures["distance_travelled_m"] > 0
         assert {"final_estimate_error_m", "steps_to_error_below_5m"} <= set(figures)
     assert summary["info_over_random_information_gain"] > 0
     assert "info / random" in capsys.readouterr().out

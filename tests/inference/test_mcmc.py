@@ -88,7 +88,9 @@ def test_weighted_belief_converts_by_deterministic_resampling():
     assert abs(np.mean(x == 1.0) - 0.25) <= 1 / 400
     keyed = diagnostics.to_inference_data(big, key=jax.random.key(0))
     assert np.asarray(keyed["posterior"]["x"]).size == 400
-    assert diagnostics.to_inference_data(belief) is not None
+    # Two particles weighted 1/4, 3/4: offset-1/2 systematic resampling keeps both, once each.
+    small = np.asarray(diagnostics.to_inference_data(belief)["posterior"]["x"]).ravel()
+    np.testing.assert_array_equal(np.sort(small), [1.0, 3.0])
     with pytest.raises(TypeError, match="data"):
         diagnostics.to_inference_data(42)
 

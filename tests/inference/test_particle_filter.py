@@ -321,7 +321,7 @@ def test_filter_options_are_the_one_way_options_travel():
     xy, y = jnp.array([1.0, 0.0]), jnp.array(1.2)
     kernel = pf.build_kernel(opts)
     step, team_step = kernel
-    assert kernel.team is team_step and pf.build_team_kernel(opts) is not None
+    assert kernel.team is team_step
     by_options, info = jax.jit(kernel.step)(jax.random.key(1), state, scenario, xy, y)
     assert bool(info.resampled)  # the options (stratified, K = 3) are exercised
     assert int(info.num_mcmc_steps) == 3 * int(info.num_moves)
