@@ -69,21 +69,25 @@ class VM3ACConfig:
             plus ``mi_warmup_alpha`` times their entropy (the critic's value is left out of
             the actor's objective, and without it only the ratio of the two weights
             matters; the critic and the variational q still learn from the replay data, the
-            temperature is not tuned). ``beta_mi`` (annealed to ``beta_mi_end``) applies
-            after the warm-up, and may be 0 there. The latent
-            values then stand for different coordinated joint actions; the reward learning
-            that follows starts from them, and the critic picks ``z*`` among them (an
-            equilibrium-selection device: on the climbing game independent soft policies
-            end at the sub-optimal (1, 1) whatever the regulariser). 0 (the dataclass
-            default): no warm-up, the published method; the matrix preset uses 1000 of its
-            3000 updates. Needs a latent (not MASAC).
+            temperature is not tuned). The latent values then stand for different
+            coordinated joint actions; the reward learning that follows starts from them,
+            and the critic picks ``z*`` among them (an equilibrium-selection device: on the
+            climbing game independent soft policies end at the sub-optimal (1, 1) whatever
+            the regulariser). ``beta_mi`` (annealed to ``beta_mi_end``) applies after the
+            warm-up, and may be 0 there: a small one keeps the modes apart while they
+            learn; a large one (1, annealed to 0) holds modes that are no equilibrium
+            (penalty k = -10: 12/16 seeds optimal at z* against 16/16 with 0.1); 0 lets the climbing game's
+            modes drift towards (1, 2) (6/16 against 8/16). 0 (the dataclass default): no
+            warm-up, the published method; the matrix preset uses 1000 of its 3000
+            updates. Needs a latent (not MASAC).
         mi_warmup_alpha: the actors' entropy temperature during the warm-up (``alpha``
             afterwards). Small but not the run's ``alpha``: near uniform policies the
             actions' MI is of fourth order in the policies' deviation from uniform and the
             entropy bonus of second order, so with the run's temperature the uniform
             policies are a local maximum and the warm-up never leaves them (climbing, alpha
-            0.1, beta 1: I(a^0; a^1) = 0.00 nats after 1000 updates). 0 lets the per-latent
-            policies saturate.
+            0.1, beta 1: I(a^0; a^1) = 0.00 nats after 1000 updates, 0/16 seeds optimal;
+            0.01: 0.70 nats, 9/16; 0.03: 0.43 nats, 6/16). Either way the per-latent
+            policies end the warm-up nearly deterministic.
         mi_bound: ``"marginal"`` (default; ``H(a^j | s)`` over the latent mixture plus
             ``E log q``: a lower bound on the actions' MI) or ``"paper"`` (``H(a^j | s, z)``
             plus ``E log q``, as published; never positive).
