@@ -10,7 +10,7 @@ import pytest
 import scipy.special as ss
 
 from infomarl.plumes import IsotropicPlume, SourceParams
-from infomarl.plumes.isotropic import log_k0, k0
+from infomarl.plumes.isotropic import k0, log_k0
 
 RTOL = 1e-5
 TINY32 = np.finfo(np.float32).tiny  # smallest normal float32, ~1.2e-38
