@@ -14,7 +14,8 @@
 - **SMAX** ``3m`` and ``2s3z`` (JaxMARL, heuristic enemy): win rate of 32 evaluation episodes
   per seed after ``SMAX_STEPS`` env steps per seed, MASAC and VM3-AC (marginal).
 
-``python -m benchmarks vm3ac [--parts matrix,mpe,smax]`` prints one JSON line.
+``python -m benchmarks.vm3ac [--parts matrix,mpe,smax]`` prints one JSON line (``python -m
+benchmarks vm3ac`` runs every part).
 """
 
 from __future__ import annotations
