@@ -81,8 +81,7 @@ def mixture_probs(policy: Policy, obs: Array, zs: Array, mask: Array | None) -> 
 
 
 def policy_entropies(policy: Policy, obs: Array, z: Array, zs: Array, log_w: Array,
-                     sample: Sample, bound: str, mask: Array | None = None, *,
-                     own_first: bool = False) -> Array:
+                     sample: Sample, bound: str, mask: Array | None = None) -> Array:
     """``H_j`` of the bound, per agent ``[N]`` (see the module docstring).
 
     Args:
@@ -90,10 +89,6 @@ def policy_entropies(policy: Policy, obs: Array, z: Array, zs: Array, log_w: Arr
         zs, log_w: mixture latents ``[M, z_size]`` and log weights ``[M]``;
         sample: the joint action drawn under ``z`` (continuous estimates use its ``u``);
         bound: ``"paper"`` or ``"marginal"``.
-        own_first: ``zs[0]`` is ``z`` itself (a Gaussian latent's mixture, see
-            :func:`~infomarl.policies.vm3ac.policy.mixture_latents`): continuous actions
-            evaluate that component as ``policy.dist(obs, z)``, the very computation the
-            sample was drawn with, so that the compiler computes it once.
     """
     if policy.discrete:
         if bound == "paper":
@@ -102,13 +97,7 @@ def policy_entropies(policy: Policy, obs: Array, z: Array, zs: Array, log_w: Arr
         return -jnp.sum(_xlogx(p), axis=-1)
     if bound == "paper":
         return -sample.logp_mi
-    if own_first and zs.shape[0] > 1:
-        m0, s0 = policy.dist(obs, z)
-        mean, log_std = jax.vmap(lambda zz: policy.dist(obs, zz))(zs[1:])  # [M - 1, N, d]
-        mean, log_std = (jnp.concatenate([m0[None], mean]),
-                         jnp.concatenate([s0[None], log_std]))
-    else:
-        mean, log_std = jax.vmap(lambda zz: policy.dist(obs, zz))(zs)  # [M, N, d]
+    mean, log_std = jax.vmap(lambda zz: policy.dist(obs, zz))(zs)  # [M, N, d]
     lp = gaussian_logpdf(sample.pre[None], mean, log_std)  # [M, N]
     return -jax.scipy.special.logsumexp(lp + log_w[:, None], axis=0)
 
@@ -214,7 +203,7 @@ def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, ob
 def actor_loss_continuous(policy: Policy, critics: Critic, qnets: VariationalQ, obs: Array,
                           state: Array, z: Array, zs: Array, log_w: Array, noise: Array, *,
                           alpha, beta: float, bound: str, use_mi: bool,
-                          reward_weight=1.0, own_first: bool = False) -> Array:
+                          reward_weight=1.0) -> Array:
     """Reparameterized actor loss ``-mean_b [w min_k Q_k(s, a) - alpha sum_j log pi^j +
     beta sum_j (H_j + log q^j(u^j | a^{-j}, s))]``, all agents' actions drawn jointly under
     one ``z`` per transition; ``w = reward_weight`` (0 during the reward-free MI warm-up).
@@ -223,14 +212,13 @@ def actor_loss_continuous(policy: Policy, critics: Critic, qnets: VariationalQ, 
         obs: ``[B, N, obs_dim]``; state: ``[B, state_dim]``; z: ``[B, z_size]``;
         zs, log_w: mixture latents ``[B, M, z_size]`` and log weights ``[B, M]``;
         noise: ``[B, N, d]`` standard normal draws.
-        own_first: ``zs[:, 0]`` is ``z`` (see :func:`policy_entropies`).
     """
     def one(o, s, zz, zm, lw, eps):
         smp = sample_from_noise(policy, o, zz, eps)
         value = (reward_weight * jnp.min(q_values(critics, s, smp.enc))
                  - alpha * jnp.sum(smp.logp))
         if use_mi:
-            h = policy_entropies(policy, o, zz, zm, lw, smp, bound, own_first=own_first)
+            h = policy_entropies(policy, o, zz, zm, lw, smp, bound)
             value = value + beta * jnp.sum(mi_bound_terms(h, log_q(qnets, s, smp, False)))
         return -value
 

@@ -193,8 +193,6 @@ class _Updater:
         self.config, self.spec, self.opts = config, spec, opts
         self.target_entropy = (_default_target_entropy(spec) if config.target_entropy is None
                                else float(config.target_entropy))
-        # A Gaussian latent's mixture starts with the sample's own z (mixture_latents).
-        self.own_first = config.latent == "gaussian"
 
     # -- latents --------------------------------------------------------------------------
     def latents(self, key: PRNGKey, b: int):
@@ -225,8 +223,7 @@ class _Updater:
             mask = jnp.ones(smp.index.shape + (self.spec.action_dim,), bool)
 
         def one(o, s, zz, zm, w, sm, m):
-            h = L.policy_entropies(policy, o, zz, zm, w, sm, bound, m if discrete else None,
-                                   own_first=self.own_first)
+            h = L.policy_entropies(policy, o, zz, zm, w, sm, bound, m if discrete else None)
             return L.mi_bound_terms(h, L.log_q(qnets, s, sm, discrete))
 
         return jax.vmap(one)(obs, states, z, zs, lw, smp, mask)
@@ -270,8 +267,6 @@ class _Updater:
         z, zs, lw = self.latents(key_z, b)
         kw = dict(alpha=alpha, beta=beta, bound=c.mi_bound, use_mi=c.use_mi,
                   reward_weight=reward_weight)
-        if not spec.discrete:
-            kw["own_first"] = self.own_first
         if spec.discrete:
             cur = self.sample_batch(key_a, params.policy, obs, z, mask)
             loss, grads = jax.value_and_grad(L.actor_loss_discrete)(
