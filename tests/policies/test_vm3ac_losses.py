@@ -207,36 +207,34 @@ def test_actor_loss_continuous_marginal_by_hand(cont):
     assert np.isclose(loss, total / 3, rtol=1e-4, atol=1e-5)
 
 
-def test_reward_weight_zero_leaves_the_critic_out(disc, cont):
+@pytest.mark.parametrize("discrete", [True, False])
+def test_reward_weight_zero_leaves_the_critic_out(disc, cont, discrete):
     """``reward_weight = 0`` (the MI warm-up) is the loss with the critics zeroed, for both
     action kinds; 1 is the default."""
-    for (_, params), discrete in ((disc, True), (cont, False)):
-        zeroed = jax.tree.map(jnp.zeros_like, params.critics)
-        b = 2
-        obs = jax.random.normal(jax.random.key(4), (b, N, 1))
-        state = obs.reshape(b, -1)
-        if discrete:
-            z = jax.nn.one_hot(jnp.array([1, 3]), LATENTS)
-            zs = jnp.broadcast_to(jnp.eye(LATENTS), (b, LATENTS, LATENTS))
-            lw = jnp.full((b, LATENTS), -math.log(LATENTS))
+    _, params = disc if discrete else cont
+    b = 2
+    obs = jax.random.normal(jax.random.key(4), (b, N, 1))
+    state = obs.reshape(b, -1)
+    kw = dict(alpha=0.3, beta=0.7, bound="marginal", use_mi=True)
+    if discrete:
+        z = jax.nn.one_hot(jnp.array([1, 3]), LATENTS)
+        zs = jnp.broadcast_to(jnp.eye(LATENTS), (b, LATENTS, LATENTS))
+        lw = jnp.full((b, LATENTS), -math.log(LATENTS))
+        loss_fn, last = L.actor_loss_discrete, (jnp.array([[0, 2], [1, 1]]), None)
+    else:
+        z = jax.random.normal(jax.random.key(5), (b, 2))
+        zs, lw = z[:, None], jnp.zeros((b, 1))
+        loss_fn, last = L.actor_loss_continuous, (jax.random.normal(jax.random.key(7),
+                                                                    (b, N, 2)),)
 
-            def loss(critics, **kw):
-                return L.actor_loss_discrete(params.policy, critics, params.qnets, obs, state,
-                                             z, zs, lw, jnp.array([[0, 2], [1, 1]]), None,
-                                             alpha=0.3, beta=0.7, bound="marginal",
-                                             use_mi=True, **kw)
-        else:
-            z = jax.random.normal(jax.random.key(5), (b, 2))
-            zs, lw = z[:, None], jnp.zeros((b, 1))
-            noise = jax.random.normal(jax.random.key(7), (b, N, 2))
+    def loss(critics, **extra):
+        return loss_fn(params.policy, critics, params.qnets, obs, state, z, zs, lw, *last,
+                       **kw, **extra)
 
-            def loss(critics, **kw):
-                return L.actor_loss_continuous(params.policy, critics, params.qnets, obs,
-                                               state, z, zs, lw, noise, alpha=0.3, beta=0.7,
-                                               bound="marginal", use_mi=True, **kw)
-        assert np.isclose(loss(params.critics, reward_weight=0.0), loss(zeroed), rtol=1e-6)
-        assert np.isclose(loss(params.critics, reward_weight=1.0), loss(params.critics))
-        assert not np.isclose(loss(params.critics), loss(zeroed))
+    zeroed = jax.tree.map(jnp.zeros_like, params.critics)
+    assert np.isclose(loss(params.critics, reward_weight=0.0), loss(zeroed), rtol=1e-6)
+    assert np.isclose(loss(params.critics, reward_weight=1.0), loss(params.critics))
+    assert not np.isclose(loss(params.critics), loss(zeroed))
 
 
 def test_temperature_loss_gradient_sign():

@@ -76,10 +76,10 @@ class VM3ACConfig:
             the regulariser). ``beta_mi`` (annealed to ``beta_mi_end``) applies after the
             warm-up, and may be 0 there: a small one keeps the modes apart while they
             learn; a large one (1, annealed to 0) holds modes that are no equilibrium
-            (penalty k = -10: 12/16 seeds optimal at z* against 16/16 with 0.1); 0 lets the climbing game's
-            modes drift towards (1, 2) (6/16 against 8/16). 0 (the dataclass default): no
-            warm-up, the published method; the matrix preset uses 1000 of its 3000
-            updates. Needs a latent (not MASAC).
+            (penalty k = -10: 12/16 seeds optimal at z* against 16/16 with 0.1); 0 lets
+            the climbing game's modes drift towards (1, 2) (6/16 against 8/16). 0 (the
+            dataclass default): no warm-up, the published method; the matrix preset uses
+            1000 of its 3000 updates. Needs a latent (not MASAC).
         mi_warmup_alpha: the actors' entropy temperature during the warm-up (``alpha``
             afterwards). Small but not the run's ``alpha``: near uniform policies the
             actions' MI is of fourth order in the policies' deviation from uniform and the
