@@ -35,13 +35,13 @@ def test_warmup_and_zstar_beat_masac_on_climbing():
     """Climbing ([[11, -30, 0], [-30, 7, 6], [0, 0, 5]]): MASAC's independent soft policies
     climb to the sub-optimal equilibrium (1, 1) = 7 (0 of 16 seeds optimal with the full
     preset); after the warm-up the latent values hold different coordinated joint actions,
-    and z* is the optimal (0, 0) where one of them does (8 of 16 seeds with the full preset;
-    6 of these 8 seeds, MASAC 0, when this test was written).
+    and z* is the optimal (0, 0) where one of them does (8 and 5 of two sets of 16 seeds
+    with the full preset; 6 of these 8 seeds, MASAC 0, when this test was written).
 
-    Seed count: if each VM3-AC seed is optimal with probability p ~ 0.5 and a MASAC seed
+    Seed count: if each VM3-AC seed is optimal with probability p ~ 0.4 and a MASAC seed
     with probability ~ 0, 8 seeds give at least 2 optimal VM3-AC seeds with probability
-    1 - 9 * 0.5^8 = 0.96 (the seeds are fixed, so the test is deterministic up to the
-    platform's floating point; the margin of 2 leaves room for that)."""
+    1 - 0.6^8 - 8 * 0.4 * 0.6^7 = 0.89 (the seeds are fixed, so the test is deterministic
+    up to the platform's floating point; the margin of 2 leaves room for that)."""
     masac = _optimal_seeds("masac", None)
     vm3 = _optimal_seeds("vm3ac", "best", **VM3AC)
     assert vm3 >= masac + 2, (vm3, masac)

@@ -298,7 +298,8 @@ VM3AC_EXTRAS: dict[str, dict] = {
     # A reward-free MI warm-up (1000 of the 3000 updates, temperature 0.01): the latent
     # values take different coordinated joint actions; then reward learning with a small
     # beta that keeps them apart, and the critic picks z* among the modes (16 seeds,
-    # climbing: 8/16 optimal at z*, MASAC 0/16, no warm-up 0/16; penalty k = -10: 16/16).
+    # climbing: 8/16 optimal at z*, 5/16 on a second set of 16 seeds; MASAC and no warm-up
+    # 0/16 on both; penalty k = -10: 16/16).
     "matrix": dict(beta_mi=0.1, mi_warmup_updates=1000, mi_warmup_alpha=0.01,
                    latent="categorical", num_latents=8),
     "mpe": dict(beta_mi=0.05, latent="gaussian", latent_dim=4, mixture_size=8),
