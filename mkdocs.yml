@@ -103,3 +103,4 @@ nav:
       - infomarl.policies.hybrid: reference/policies.hybrid.md
       - infomarl.policies.vm3ac: reference/policies.vm3ac.md
       - infomarl.experiments: reference/experiments.md
+      - infomarl.tree: reference/tree.md
