@@ -35,6 +35,7 @@ from infomarl.envs import MatrixGame
 from infomarl.envs.matrix_game import payoff_matrix
 from infomarl.policies import vm3ac
 from infomarl.policies.vm3ac import losses
+from infomarl.tree import take
 
 SEEDS = 16
 GAMES = (("climbing", None), ("penalty", -10.0), ("penalty", -50.0), ("penalty", -100.0))
@@ -134,7 +135,7 @@ def _evaluate(state, env, seeds, episodes, modes=("zero", "best")):
     for mode in modes:
         rets, wins = [], []
         for s in range(seeds):
-            pol = jax.tree.map(lambda x, s=s: x[s], state.params.policy)
+            pol = take(state.params.policy, s)
             r = vm3ac.evaluate_episodes(jax.random.key(100 + s), pol, env, episodes, mode=mode,
                                         max_steps=200)
             rets.append(np.asarray(r.returns))

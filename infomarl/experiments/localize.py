@@ -213,7 +213,7 @@ def summarize(run: dict, threshold_m: float = 5.0, source: SourceParams | None =
         num = beliefs.log_weights.shape[0]
         ents, dens = [], []
         for a in range(num):
-            b = jax.tree.map(lambda v, a=a: v[a], beliefs)
+            b = take(beliefs, a)
             ents.append(float(entropy(b, "gaussian")))
             dens.append(density_at(np.asarray(b.array())[:, :2], np.asarray(b.weights()),
                                    np.array([float(source.x), float(source.y)])))

@@ -28,6 +28,7 @@ from infomarl.checkpoint import CheckpointError, load_checkpoint, read_header, s
 from infomarl.envs.matrix_game import GAMES, MatrixGame
 from infomarl.envs.spec import EnvSpec, env_spec
 from infomarl.policies import vm3ac
+from infomarl.tree import take
 
 __all__ = ["ALGORITHMS", "TrainRunConfig", "make_env", "env_family", "learner_config",
            "train_env", "run_train", "load_policy", "evaluate_env", "run_evaluate",
@@ -457,7 +458,7 @@ def evaluate_env(checkpoint, env, *, episodes: int = 100, mode: str = "zero", se
     seeds = int(header["seeds"])
     returns, wins = [], []
     for s, k in enumerate(jax.random.split(jax.random.key(seed), seeds)):
-        one = jax.tree.map(lambda x, s=s: x[s], policy)
+        one = take(policy, s)
         one = vm3ac.Policy(one.actors, one.best_z, one.has_best, spec.agents, one.discrete,
                            one.latent, one.z_size, one.low, one.high)
         res = vm3ac.evaluate_episodes(k, one, env, episodes, mode=mode)

@@ -56,6 +56,7 @@ from infomarl.inference.belief import ParticleBelief
 from infomarl.inference.information import kl_divergence
 from infomarl.inference.particle_filter import FilterState, UpdateInfo
 from infomarl.plumes.source import Scenario, SourceParams, SourcePrior
+from infomarl.tree import take
 from infomarl.types import Array, ArrayLike, PRNGKey
 
 __all__ = [
@@ -748,7 +749,7 @@ def agreement(team, reference: ParticleBelief | None = None, *, k: int = 3,
     cov = reference.cov() + 1e-9 * jnp.eye(3, dtype=means.dtype)
     diff = means - ref_mean
     maha = jnp.sqrt(jnp.einsum("ai,ij,aj->a", diff, jnp.linalg.inv(cov), diff))
-    kl = jnp.stack([kl_divergence(jax.tree.map(lambda v, i=i: v[i], beliefs), reference,
+    kl = jnp.stack([kl_divergence(take(beliefs, i), reference,
                                   method="knn", k=k) for i in range(a)])
     return Agreement(kl, error, maha, disagreement)
 

@@ -42,6 +42,7 @@ from infomarl.policies.seeking import (
     random_walk,
     space_aware_infotaxis,
 )
+from infomarl.tree import take
 from infomarl.types import Array, PRNGKey
 
 __all__ = ["Plan", "Heuristic", "planner", "per_agent", "check_plan", "info_gain_motion",
@@ -174,7 +175,7 @@ def info_gain_motion(cost_weight: float = 0.0, *, horizon: float = 5.0,
         chosen, actions = [], []
         keys = jax.random.split(key, num)
         for i in range(num):
-            belief = jax.tree.map(lambda v, i=i: v[i], views.belief)
+            belief = take(views.belief, i)
             targets = jnp.clip(views.position[i] + horizon * views.max_speed * moves, lo, hi)
             if chosen:
                 heard = views.links[i, :i]

@@ -23,6 +23,7 @@ from jax.scipy.special import xlogy
 from infomarl._validation import is_concrete
 from infomarl.envs.source_seeking import SeekingView, SourceSeeking, grid_moves
 from infomarl.inference.grid import GridBelief, HitModel
+from infomarl.tree import take
 from infomarl.types import Array, PRNGKey
 
 __all__ = ["SeekingHeuristic", "infotaxis", "space_aware_infotaxis", "greedy",
@@ -227,7 +228,7 @@ def _sequential(score_fn, higher_is_better: bool = True, alone_fn=None):
         chosen = jnp.zeros((a, env.dims), jnp.int32)
         actions = []
         for i in range(a):
-            belief = jax.tree.map(lambda v, i=i: v[i], views.belief)
+            belief = take(views.belief, i)
             cand, valid = _candidates(env, views.position[i])
             mask = (jnp.arange(a) < i) & views.adjacency[i]
             mask = mask.at[i].set(True)

@@ -18,6 +18,7 @@ from infomarl.experiments.hybrid import (
 )
 from infomarl.policies import vm3ac
 from infomarl.policies.hybrid import COMMUNICATE, FOLLOW, HOLD
+from infomarl.tree import take
 
 TINY_TASK = {"num_agents": 2, "num_particles": 32, "max_steps": 10, "macro_steps": 5}
 TINY_LEARNER = {"num_envs": 2, "batch_size": 8, "learning_starts": 8, "hidden": [8]}
@@ -97,7 +98,7 @@ def test_short_training_improves_the_return():
     start = np.asarray(metrics["mean_return"])[:, 0]  # [seeds], uniform decisions
     assert np.all(np.isfinite(start)) and np.all(start < 0)
     for s in range(2):
-        policy = jax.tree.map(lambda x, s=s: x[s], state.params.policy)
+        policy = take(state.params.policy, s)
         learned = float(jnp.mean(vm3ac.evaluate(jax.random.key(1), policy, env, 4)))
         assert learned > start[s], (s, float(start[s]), learned)
 

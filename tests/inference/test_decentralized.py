@@ -125,7 +125,7 @@ def test_sharing_on_complete_graph_is_the_centralized_filter():
     kernel = pf.build_team_kernel()
     ref = scheme.init(jax.random.key(0), a, n, steps * a).filters
     single = pf.build_kernel()
-    solo = [jax.tree.map(lambda v, i=i: v[i], ref) for i in range(a)]
+    solo = [take(ref, i) for i in range(a)]
     for t in range(steps):
         xy = survey(t, a, steps)
         y = sc.simulate(jax.random.key(1000 + t), SOURCE, xy)

@@ -16,6 +16,7 @@ from infomarl.plumes import (
     SourceParams,
     SourcePrior,
 )
+from infomarl.tree import take
 from tests.inference._models import LinearRatePlume
 
 PRIOR = SourcePrior(((0.0, 100.0), (0.0, 100.0)), log_rate_mean=0.5, log_rate_std=1.0)
@@ -208,7 +209,7 @@ def test_vmap_over_a_team_of_filters():
         keys, states, scenario, xy[0], y[0])
     assert infos.ess.shape == (a,)
     for i in range(a):
-        single = jax.tree.map(lambda v, i=i: v[i], states)
+        single = take(states, i)
         one, _ = jax.jit(kernel)(keys[i], single, scenario, xy[0], y[0])
         np.testing.assert_allclose(team.belief.log_weights[i], one.belief.log_weights, rtol=1e-5,
                                    atol=1e-5)
@@ -427,7 +428,7 @@ def test_team_kernel_compacts_moves_without_changing_results():
     lanes = jnp.linspace(95.0, 35.0, a)
     truth = SourceParams(30.0, 55.0, 0.5)
     team = dc.init_team(jax.random.key(0), scenario, a, 128, steps)
-    halves = [jax.tree.map(lambda v, s=s: v[s], team) for s in (slice(0, 8), slice(8, 16))]
+    halves = [take(team, s) for s in (slice(0, 8), slice(8, 16))]
     kernel = jax.jit(pf.build_team_kernel())
     moved = 0
     for t in range(steps):

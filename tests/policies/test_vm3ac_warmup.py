@@ -7,6 +7,7 @@ import pytest
 
 from infomarl.envs import MatrixGame
 from infomarl.policies import vm3ac
+from infomarl.tree import take
 
 SEEDS = 8
 # The matrix preset on half its budget (its learning rates, temperature and critic): 1 400
@@ -24,7 +25,7 @@ def _optimal_seeds(algorithm: str, z, **overrides) -> int:
         jax.random.split(jax.random.key(0), SEEDS))
     found = 0
     for s in range(SEEDS):
-        policy = jax.tree.map(lambda x, s=s: x[s], state.params.policy)
+        policy = take(state.params.policy, s)
         a = vm3ac.act(policy, jnp.ones((2, 1)), z)
         found += int(float(env.payoff[a[0], a[1]]) == env.optimal_value)
     return found
