@@ -55,9 +55,12 @@ __all__ = [
     "move_batch_sizes",
     "from_unconstrained",
     "MOVE_METHODS",
+    "GAIN_ESTIMATORS",
 ]
 
 MOVE_METHODS = ("rwmh", "hmc")
+#: Estimators of ``UpdateInfo.information_gain`` (``FilterOptions.gain_estimator``).
+GAIN_ESTIMATORS = ("stages", "posterior")
 
 
 class FilterState(NamedTuple):
@@ -86,9 +89,37 @@ class UpdateInfo(NamedTuple):
         acceptance_rate: mean MCMC acceptance over particles and steps (NaN if no move).
         resampled: whether the step resampled and moved.
         log_evidence_increment: ``log p(y_t | y_1:t-1)`` estimate (nats; 0 for an outlier).
-        information_gain: ``D_KL(posterior || prior)`` of this update (nats), estimated as
-            ``E_posterior[log p(y_t | theta)] - log p(y_t | y_1:t-1)``; without a move this is
-            exactly the KL between the weightings of the same particles.
+        information_gain: estimate of ``D_KL(posterior || prior)`` of this update (nats;
+            ``[]`` per filter, ``[A]`` from ``team_step``; 0 for an outlier). How it is
+            estimated is ``FilterOptions.gain_estimator``:
+
+            * ``"stages"`` (default): ``sum_k KL(w^k || w^(k-1))`` over the update's tempering
+              stages ``k``, ``KL(w^k || w^(k-1)) = sum_i w^k_i (log w^k_i - log w^(k-1)_i)``
+              between the stage's new weights and the previous weights of the same particles,
+              taken before any move. A stage that starts from equal weights (after a move, or
+              from a freshly resampled or initial belief) contributes ``log N - H(w^k) <=
+              log N``, so such an update gives at most ``num_stages * log N`` (in general a
+              stage gives at most ``-log min_i w^(k-1)_i``). With one stage and no move (the
+              common case) it is exactly the KL between the two weightings, bit for bit what
+              ``"posterior"`` gives.
+
+              With tempering it estimates a *lower bound* of the KL. For the exact tempered
+              posteriors ``pi_k ~ prior * p(y_t | theta)^lam_k`` and ``l = log p(y_t | theta)``,
+              ``sum_k KL(pi_k || pi_(k-1)) = sum_k (lam_k - lam_(k-1)) E_pi_k[l] - log Z``
+              while ``KL(pi_1 || pi_0) = E_pi_1[l] - log Z``; since ``E_pi_lam[l]`` does not
+              decrease in ``lam`` (its derivative is ``Var_pi_lam[l]``), the sum falls short by
+              ``sum_k (lam_k - lam_(k-1)) (E_pi_1[l] - E_pi_k[l]) >= 0``, zero for one stage.
+              The particle estimate is not a bound sample by sample. Measured on one
+              linear-Gaussian reading (exact KL 4.43 nats, three stages, path bound 3.73
+              nats): bias -0.87 / -0.69 / -0.70 nats at N = 32 / 256 / 4096, max 6.8 nats at
+              N = 32 (50 seeds); on a first plume detection (7.7 nats): bias -2.8 / -0.2 /
+              -0.6, max 23 / 27 / 8 nats.
+            * ``"posterior"``: ``E_posterior[log p(y_t | theta)] - log p(y_t | y_1:t-1)``
+              over the moved particles, with the SMC evidence increment. Consistent (bias
+              0.005 nats at N = 4096 on the linear-Gaussian reading) but heavy-tailed at
+              small N, where ``log p(y_t | y_1:t-1)`` is biased low after tempering while the
+              moved particles sit at high likelihood: on the plume detection bias +231 /
+              +135 / +0.14 nats, max 2048 / 1995 / 9 nats at N = 32 / 256 / 4096.
         outlier: every particle gave the measurement zero likelihood (or NaN); the
             measurement was rejected and the state left as it was.
         log_overflow: the log was full, so the oldest measurement was dropped from the
@@ -212,6 +243,19 @@ def _batch_ll(params: SourceParams, scenario: Scenario, xy: Array, y: Array,
     return jnp.where(jnp.isnan(ll), -jnp.inf, ll)
 
 
+def _reweighting_kl(log_w_new: Array, ll: Array, delta: Array, log_norm: Array) -> Array:
+    """``KL(w' || w) = sum_i w'_i (log w'_i - log w_i)`` (nats) of one reweighting stage.
+
+    ``w'_i = w_i exp(delta * ll_i - log_norm)``, so ``log w'_i - log w_i = delta * ll_i -
+    log_norm`` and the KL needs no weights but the new ones: ``log_w_new[..., N]``
+    (normalized), ``ll[..., N]``, ``delta[..., 1]`` and ``log_norm[...]`` (the stage's
+    log-normalizer); returns ``[...]``, floored at 0 against round-off.
+    """
+    w = jnp.exp(log_w_new)
+    expected = jnp.sum(jnp.where(w > 0, w * jnp.where(delta > 0, delta * ll, 0.0), 0.0), -1)
+    return jnp.maximum(expected - log_norm, 0.0)
+
+
 def _ess_of(log_w: Array) -> Array:
     """ESS of (unnormalized) log-weights, along the last axis (blackjax's ``log_ess``)."""
     return jnp.exp(jnp.vectorize(log_ess, signature="(n)->()")(log_w))
@@ -254,6 +298,17 @@ class FilterOptions:
         adapt_step: adapt ``log_step_scale`` by ``0.5 * (acceptance - target)`` per move.
         max_tempering_stages: at most this many stages per measurement (>= 1); the last one
             takes whatever of the likelihood is left. ``1`` disables tempering.
+        gain_estimator: how ``UpdateInfo.information_gain`` is estimated, one of
+            ``GAIN_ESTIMATORS`` (both cost no extra likelihood evaluations and agree bit for
+            bit on an update of one stage without a move). ``"stages"`` (default): the sum
+            over the update's tempering stages of the KL between each stage's new weights and
+            the previous weights of the same particles, at most ``log N`` per stage that
+            starts from equal weights; bounded, but with tempering it estimates a lower bound
+            of the update's KL (0.7 nats short of 4.4 on a three-stage reading, at any N).
+            ``"posterior"``: ``E_post[log p(y_t | theta)] - log p(y_t | y_1:t-1)`` over the
+            moved particles; consistent, the better choice at N in the thousands, but with
+            spikes of hundreds to thousands of nats on one update at N = 32-256. See
+            ``UpdateInfo.information_gain`` for the measurements.
 
     Example:
         >>> opts = FilterOptions(num_mcmc_steps=3, max_mcmc_steps=12)
@@ -274,6 +329,7 @@ class FilterOptions:
     target_acceptance: float | None = None
     adapt_step: bool = True
     max_tempering_stages: int = 16
+    gain_estimator: str = "stages"
 
     def __post_init__(self):
         def is_int(v):
@@ -293,6 +349,9 @@ class FilterOptions:
             raise ValueError(f"`jump_tolerance` must be > 0, got {self.jump_tolerance!r}")
         if self.move not in MOVE_METHODS:
             raise ValueError(f"unknown `move` {self.move!r}; choose from {MOVE_METHODS}")
+        if self.gain_estimator not in GAIN_ESTIMATORS:
+            raise ValueError(f"unknown `gain_estimator` {self.gain_estimator!r}; choose from "
+                             f"{GAIN_ESTIMATORS}")
         get_resampler(self.resampling)
         check_positive_int("num_integration_steps", self.num_integration_steps)
         check_positive_int("max_tempering_stages", self.max_tempering_stages)
@@ -488,6 +547,7 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
     if target_acceptance is None:
         target_acceptance = 0.3 if move == "rwmh" else 0.7
     adapt_step = opts.adapt_step
+    gain_estimator = opts.gain_estimator
 
     def resample_move(key, params, log_w, log, temper, bucket, scenario, log_step_scale,
                       coeffs=None):
@@ -576,6 +636,7 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
         ll: Array
         lam: Array
         increment: Array
+        stage_kl: Array
         stage: Array
         moves: Array
         acc_sum: Array
@@ -609,11 +670,12 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
 
         def plain(_):
             """Every filter keeps its ESS: one stage, no move, no tempering loop."""
-            return Carry(keys, states.belief.particles,
-                         jnp.where(outlier[:, None], log_w0, log_w_plain), ll0,
-                         jnp.ones_like(zeros), jnp.where(outlier, 0.0, inc_plain),
-                         (~outlier).astype(jnp.int32), izeros, zeros, states.log_step_scale,
-                         izeros)
+            log_w = jnp.where(outlier[:, None], log_w0, log_w_plain)
+            increment = jnp.where(outlier, 0.0, inc_plain)
+            kl = _reweighting_kl(log_w, ll0, jnp.ones((num_filters, 1), dtype), increment)
+            return Carry(keys, states.belief.particles, log_w, ll0, jnp.ones_like(zeros),
+                         increment, jnp.where(outlier, 0.0, kl), (~outlier).astype(jnp.int32),
+                         izeros, zeros, states.log_step_scale, izeros)
 
         def cond(c: Carry):
             return jnp.any((c.lam < 1.0) & ~outlier)
@@ -637,6 +699,9 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
             unnorm = _tempered(c.log_w, c.ll, delta[:, None])
             inc = logsumexp(unnorm, axis=-1)
             log_w = jnp.where(active[:, None], unnorm - inc[:, None], c.log_w)
+            # This stage's KL between the new and the previous weights of the same particles,
+            # taken before any move: at most log N when the stage starts from equal weights.
+            stage_kl = jnp.where(active, _reweighting_kl(log_w, c.ll, delta[:, None], inc), 0.0)
             partial_stage = delta < remaining
             lam = jnp.where(active, jnp.where(partial_stage, c.lam + delta, 1.0), c.lam)
             # A partial stage always ends at the threshold: it is followed by a move.
@@ -688,23 +753,28 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
             params = jax.tree.map(pick, m_params, c.params)
             equal = jnp.full_like(log_w, -jnp.log(n))
             return Carry(key, params, pick(equal, log_w), pick(m_ll, c.ll), lam,
-                         c.increment + inc, c.stage + active.astype(jnp.int32),
+                         c.increment + inc, c.stage_kl + stage_kl,
+                         c.stage + active.astype(jnp.int32),
                          c.moves + do_move.astype(jnp.int32),
                          c.acc_sum + jnp.where(do_move, m_acc, 0.0),
                          pick(m_lss, c.log_step_scale),
                          c.mcmc_steps + jnp.where(do_move, m_steps, 0))
 
         def tempered(_):
-            init_carry = Carry(keys, states.belief.particles, log_w0, ll0, zeros, zeros, izeros,
-                               izeros, zeros, states.log_step_scale, izeros)
+            init_carry = Carry(keys, states.belief.particles, log_w0, ll0, zeros, zeros, zeros,
+                               izeros, izeros, zeros, states.log_step_scale, izeros)
             return jax.lax.while_loop(cond, body, init_carry)
 
         easy = outlier | (plain_ess >= threshold * (1.0 + 1e-4))
         c = jax.lax.cond(jnp.all(easy), plain, tempered, None)
-        # D_KL(post || prior) = E_post[log p(y | theta)] - log p(y | past), valid after moves.
-        w = jnp.exp(c.log_w)
-        expected_ll = jnp.sum(jnp.where(w > 0, w * c.ll, 0.0), axis=-1)
-        info_gain = jnp.where(outlier, 0.0, jnp.maximum(expected_ll - c.increment, 0.0))
+        if gain_estimator == "stages":
+            info_gain = c.stage_kl
+        else:
+            # D_KL(post || prior) = E_post[log p(y | theta)] - log p(y | past), after moves.
+            w = jnp.exp(c.log_w)
+            expected_ll = jnp.sum(jnp.where(w > 0, w * c.ll, 0.0), axis=-1)
+            info_gain = jnp.maximum(expected_ll - c.increment, 0.0)
+        info_gain = jnp.where(outlier, 0.0, info_gain)
         new_belief = ParticleBelief(c.params, c.log_w)
         ess = jnp.where(outlier, jax.vmap(ParticleBelief.ess)(states.belief), plain_ess)
         acc = jnp.where(c.moves > 0, c.acc_sum / jnp.maximum(c.moves, 1), jnp.nan)

@@ -351,7 +351,7 @@ def test_filter_options_are_the_one_way_options_travel():
     [({"max_mcmc_steps": -1}, "max_mcmc_steps"), ({"max_mcmc_steps": 2.5}, "max_mcmc_steps"),
      ({"jump_tolerance": 0.0}, "jump_tolerance"), ({"target_acceptance": 1.5}, "target_acc"),
      ({"step_scale": -1.0}, "step_scale"), ({"max_tempering_stages": 0}, "max_tempering"),
-     ({"adapt_step": 1}, "adapt_step")],
+     ({"adapt_step": 1}, "adapt_step"), ({"gain_estimator": "mean"}, "gain_estimator")],
 )
 def test_filter_options_validate_on_construction(kwargs, match):
     with pytest.raises((ValueError, TypeError), match=match):
@@ -444,3 +444,132 @@ def test_team_kernel_compacts_moves_without_changing_results():
     both = jax.tree.map(lambda u, v: jnp.concatenate([u, v]), *halves)
     for got, want in zip(jax.tree.leaves(team), jax.tree.leaves(both), strict=True):
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
+
+
+# -- the per-update information gain ----------------------------------------------------------
+def _gaussian_stage_kls(sigma, c=1.0, y=1.3, m0=0.5, s0=1.0, threshold=0.5, max_stages=16):
+    """Large-N limit of the "stages" gain for one ``LinearRatePlume`` reading: the exact KLs
+    between consecutive tempered posteriors ``N(m_lam, v_lam)`` along the schedule the filter
+    adapts to as N -> inf (each stage ends where ESS / N = 1 / (1 + chi^2) = ``threshold``).
+
+    Returns ``(sum of stage KLs, number of stages, exact KL(posterior || prior))`` (nats).
+    """
+    def post(lam):
+        prec = 1 / s0**2 + lam * c**2 / sigma**2
+        return (m0 / s0**2 + lam * c * y / sigma**2) / prec, 1 / prec
+
+    def ess_fraction(a, b):  # 1 / E_a[(p_b / p_a)^2] for Gaussians p_a, p_b (v_b < v_a)
+        (ma, va), (mb, vb) = post(a), post(b)
+        second = np.sqrt(va) / vb / np.sqrt(2 / vb - 1 / va) * np.exp((mb - ma)**2 / (2 * va - vb))
+        return 1 / second
+
+    def kl(a, b):  # KL(p_b || p_a)
+        (ma, va), (mb, vb) = post(a), post(b)
+        return 0.5 * (vb / va + (mb - ma)**2 / va - 1 - np.log(vb / va))
+
+    lam, total, stages = 0.0, 0.0, 0
+    while lam < 1.0:
+        if stages + 1 >= max_stages or ess_fraction(lam, 1.0) >= threshold:
+            new = 1.0
+        else:
+            lo, hi = lam, 1.0
+            for _ in range(60):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if ess_fraction(lam, mid) >= threshold else (lo, mid)
+            new = max(lo, min(1.0, lam + 1 / max_stages))
+        total, lam, stages = total + kl(lam, new), new, stages + 1
+    return total, stages, kl(0.0, 1.0)
+
+
+def _team_update(scenario, n, num_filters, xy, y, **options):
+    states = jax.vmap(lambda k: pf.init(k, scenario, n, 4))(
+        jax.random.split(jax.random.key(0), num_filters))
+    keys = jax.random.split(jax.random.key(1), num_filters)
+    kernel = jax.jit(pf.build_team_kernel(**options))
+    return kernel(keys, states, scenario, jnp.broadcast_to(jnp.asarray(xy), (num_filters, 1, 2)),
+                  jnp.broadcast_to(jnp.asarray(y), (num_filters, 1)),
+                  jnp.ones((num_filters, 1), bool))
+
+
+@pytest.mark.slow
+def test_untempered_gain_is_the_reweighting_kl_of_both_estimators():
+    """One stage without a move: the default "stages" gain is bit-identical to the former
+    "posterior" estimator, and both are the KL between the weightings of the same particles,
+    also from unequal weights (the second update)."""
+    scenario = linear_scenario(sigma=1.0)
+    state = pf.init(jax.random.key(0), scenario, 300, capacity=4)
+    reading = jax.jit(jax.vmap(lambda p, xy, y: scenario.log_likelihood(p, xy[None], y[None]),
+                               in_axes=(0, None, None)))
+    for t, (xy, y) in enumerate([([1.0, 0.0], 1.3), ([0.7, 5.0], 0.2)]):
+        xy, y = jnp.array(xy), jnp.array(y)
+        new, info = pf.update(jax.random.key(t), state, scenario, xy, y)
+        old, old_info = pf.update(jax.random.key(t), state, scenario, xy, y,
+                                  gain_estimator="posterior")
+        assert int(info.num_stages) == 1 and int(info.num_moves) == 0
+        np.testing.assert_array_equal(info.information_gain, old_info.information_gain)
+        lw = np.asarray(state.belief.normalized_log_weights(), np.float64)
+        lw_new = np.asarray(new.belief.log_weights, np.float64)
+        if t == 1:
+            assert np.ptp(lw) > 0.1  # the second update starts from unequal weights
+        w_new = np.exp(lw_new)
+        kl = np.sum(w_new * (lw_new - lw))
+        # float32 weights: the two computations agree to float32 rounding of ~1 nat terms.
+        np.testing.assert_allclose(float(info.information_gain), kl, rtol=1e-4, atol=1e-5)
+        ll = np.asarray(reading(state.belief.particles, xy, y), np.float64)
+        assert kl > 0 and np.allclose(lw_new, lw + ll - float(info.log_evidence_increment),
+                                      atol=1e-4)
+        state = new
+
+
+@pytest.mark.slow
+def test_stage_gain_is_bounded_where_the_posterior_estimate_spikes():
+    """A first detection 6 m downwind of the source (default scenario, N = 32): tempered over
+    several stages, each starting from equal weights, so the "stages" gain is at most
+    num_stages * log N; the "posterior" estimate exceeds that bound on some of the 64 seeds
+    (hundreds of nats; the exact KL is 7.7 nats)."""
+    from infomarl.plumes.scenarios import default_scenario
+
+    scenario = default_scenario()
+    xy = jnp.array([[36.0, 50.0]])
+    y = scenario.simulate(jax.random.key(123), SourceParams(30.0, 50.0, 0.0), xy)
+    n = 32
+    states, info = _team_update(scenario, n, 64, xy, y)
+    old_states, old = _team_update(scenario, n, 64, xy, y, gain_estimator="posterior")
+    # The estimator changes nothing else: the same particle paths and evidence.
+    np.testing.assert_array_equal(states.belief.array(), old_states.belief.array())
+    np.testing.assert_array_equal(states.log_evidence, old_states.log_evidence)
+    gain, stages = np.asarray(info.information_gain), np.asarray(info.num_stages)
+    assert stages.max() > 1 and np.all(np.isfinite(gain)) and np.all(gain >= 0)
+    bound = stages * np.log(n)
+    # Each stage is log N - H(new weights) <= log N; 1e-4 nat allows float32 rounding.
+    assert np.all(gain <= bound + 1e-4)
+    assert np.any(np.asarray(old.information_gain) > bound)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sigma", [0.8, 0.01])
+def test_stage_gain_matches_the_exact_kl_along_the_tempered_path(sigma):
+    """Linear-Gaussian reading, N = 512, 24 filters. sigma = 0.8 (ESS / N = 0.68 without
+    tempering): one stage, so the gain estimates the exact KL(posterior || prior), 0.28 nats.
+    sigma = 0.01 (exact KL 4.43 nats): three stages, and the gain estimates the sum of the
+    exact stage KLs along the tempered path (3.73 nats), a lower bound of the KL (see
+    ``UpdateInfo.information_gain``)."""
+    scenario = linear_scenario(sigma=sigma)
+    path, stages, exact = _gaussian_stage_kls(sigma)
+    assert path <= exact + 1e-12 and (stages == 1) == (sigma == 0.8)
+    if stages == 1:
+        np.testing.assert_allclose(path, exact, rtol=1e-12)
+    else:
+        assert path < exact - 0.5  # the gap of the tempered path is real
+    a = 24
+    n = 512
+    _, info = _team_update(scenario, n, a, [1.0, 0.0], 1.3)
+    if stages == 1:
+        assert np.all(np.asarray(info.num_stages) == 1)
+    gain = np.asarray(info.information_gain, np.float64)
+    # The 24 filters are independent: the standard error of their mean gain is the sample sd
+    # over sqrt(24) (measured sd ~0.2 nat at sigma = 0.01, so s.e. ~0.04). 4 s.e. bounds the
+    # Monte Carlo error; stages / N allows for the O(1/N) bias of the self-normalized stage
+    # KLs (and of the schedule, which at finite N ends each stage at a random ESS).
+    se = gain.std(ddof=1) / np.sqrt(a)
+    assert abs(gain.mean() - path) < 4 * se + stages / n
