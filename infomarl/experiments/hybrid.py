@@ -12,6 +12,7 @@ import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,7 +32,7 @@ from infomarl.policies.hybrid import (
 from infomarl.tree import take
 
 __all__ = ["HybridTask", "ALGOS", "FIXED_POLICIES", "make_hybrid_env", "hybrid_learner_config",
-           "fixed_policy", "learned_policy", "rollout", "evaluate_policies",
+           "fixed_policy", "learned_policy", "LearnedPolicy", "rollout", "evaluate_policies",
            "run_train_hybrid", "run_evaluate_hybrid", "markdown_table", "plot_hybrid_eval"]
 
 ALGOS = ("vm3ac", "masac")
@@ -137,12 +138,40 @@ def fixed_policy(name: str):
     return _fixed_decide(FIXED_POLICIES.index(name))
 
 
-def learned_policy(policy, z="zero"):
-    """``decide(key, obs[A, D]) -> decisions[A]``: the learned policy, deterministic
-    (argmax), with execution latent ``z`` (see ``vm3ac.act``)."""
+class LearnedPolicy(eqx.Module):
+    """``decide(key, obs[A, D]) -> decisions[A]`` of a trained actor: deterministic (argmax),
+    with execution latent ``z`` (see ``vm3ac.act``). A pytree (the actor's weights are its
+    leaves), so :func:`evaluate_policies` passes it to one compiled rollout as an argument
+    instead of compiling the weights in."""
+
+    policy: object
+    z: object = eqx.field(static=True)
+
+    def __call__(self, key, obs):
+        from infomarl.policies import vm3ac
+
+        return vm3ac.act(self.policy, obs, self.z).astype(jnp.int32)
+
+
+def learned_policy(policy, z="zero") -> LearnedPolicy:
+    """The trained actor ``policy`` (a ``vm3ac.Policy``) as a decision rule, deterministic
+    (argmax), with execution latent ``z``: ``"zero"``, ``"best"`` or an int (categorical
+    latents; see ``vm3ac.act``).
+
+    Raises:
+        TypeError: ``policy`` is not a ``vm3ac.Policy``.
+        ValueError: an unknown ``z``, or ``"best"`` on a policy without a chosen ``z*``.
+    """
     from infomarl.policies import vm3ac
 
-    return lambda key, obs: vm3ac.act(policy, obs, z).astype(jnp.int32)
+    if not isinstance(policy, vm3ac.Policy):
+        raise TypeError(f"`policy` must be a vm3ac.Policy, got {type(policy).__name__}")
+    if not isinstance(z, (str, int)):
+        raise TypeError(f"`z` must be 'zero', 'best' or an int, got {type(z).__name__}")
+    decide = LearnedPolicy(policy, z)
+    # Validate eagerly (the same call raises a clear error here that jit could not).
+    decide(None, jnp.zeros((policy.num_agents, policy.obs_dim), jnp.float32))
+    return decide
 
 
 def rollout(key, env: HybridPlumeSearch, decide, source):
@@ -194,6 +223,27 @@ def episode_metrics(out: dict) -> dict:
             "decision_frequency": {d: float(np.mean(dec == i)) for i, d in enumerate(DECISIONS)}}
 
 
+def _compiled_rollout(env: HybridPlumeSearch, rules: list):
+    """``run(key, source, code)``: one compiled rollout for every policy of an evaluation.
+
+    ``code`` (traced) picks the decision rule: ``0 .. len(FIXED_POLICIES) - 1`` the fixed
+    policies, then ``rules`` in order. The rules' arrays (a :class:`LearnedPolicy`'s weights)
+    are arguments of the compiled function, other leaves static.
+    """
+    num_fixed = len(FIXED_POLICIES)
+
+    @eqx.filter_jit
+    def run(key, source, code, rules):
+        branches = [lambda k, obs: _fixed_decide(jnp.minimum(code, num_fixed - 1))(k, obs)]
+        branches += [lambda k, obs, rule=rule: jnp.asarray(rule(k, obs), jnp.int32)
+                     for rule in rules]
+        branch = jnp.maximum(code - num_fixed + 1, 0)
+        return rollout(key, env, lambda k, obs: jax.lax.switch(branch, branches, k, obs),
+                       source)
+
+    return lambda key, source, code: run(key, source, code, tuple(rules))
+
+
 def evaluate_policies(key, env: HybridPlumeSearch, policies: dict, episodes: int, *,
                       scenario: str = "default", progress: bool = True) -> dict:
     """Every policy on the same ``episodes`` seeded releases of ``env``'s scenario.
@@ -201,8 +251,10 @@ def evaluate_policies(key, env: HybridPlumeSearch, policies: dict, episodes: int
     Args:
         key: PRNG key (releases and episode keys; the same for every policy).
         env: the hybrid env.
-        policies: name -> ``decide(key, obs[A, D]) -> decisions[A]``, or the name of one
-            of :data:`FIXED_POLICIES` (those share one compilation).
+        policies: name -> ``decide(key, obs[A, D]) -> decisions[A]`` (e.g.
+            :func:`learned_policy`), or the name of one of :data:`FIXED_POLICIES`. Every
+            policy runs in one compiled rollout (a :class:`LearnedPolicy`'s weights are its
+            arguments, so trained actors of one architecture do not recompile).
         episodes: releases.
         scenario: the named scenario ``env`` was built on (its release box).
 
@@ -210,25 +262,31 @@ def evaluate_policies(key, env: HybridPlumeSearch, policies: dict, episodes: int
         name -> ``final_error``, ``steps_to_localize``, ``energy``, ``messages``,
         ``exposure`` (each ``{"mean", "ci95", "n"}``; ``steps_to_localize`` over the
         localized episodes), ``localized_fraction``, ``decision_frequency``, ``seconds``.
+
+    Raises:
+        ValueError: a policy name that is not one of :data:`FIXED_POLICIES`.
     """
     named = get_scenario(scenario)
     key_src, key_eps = jax.random.split(key)
     sources = [sample_release(k, named) for k in jax.random.split(key_src, episodes)]
     keys = jax.random.split(key_eps, episodes)
-    # One compiled rollout for all the fixed policies (their index is an argument), one for
-    # each other policy.
-    fixed = jax.jit(lambda k, s, code: rollout(k, env, _fixed_decide(code), s))
+    unknown = [d for d in policies.values() if isinstance(d, str) and d not in FIXED_POLICIES]
+    if unknown:
+        raise ValueError(f"unknown fixed policies {unknown}; choose from {FIXED_POLICIES}")
+    rules, codes = [], {}  # codes: name -> its rule's index in the one compiled rollout
+    for name, decide in policies.items():
+        if isinstance(decide, str):
+            codes[name] = jnp.int32(FIXED_POLICIES.index(decide))
+        else:
+            codes[name] = jnp.int32(len(FIXED_POLICIES) + len(rules))
+            rules.append(decide)
+    run = _compiled_rollout(env, rules)
     results = {}
     with tqdm(total=episodes * len(policies), desc="evaluate", disable=not progress) as bar:
-        for name, decide in policies.items():
-            if isinstance(decide, str):
-                code = jnp.int32(FIXED_POLICIES.index(decide))
-                run = lambda k, s, code=code: fixed(k, s, code)  # noqa: E731
-            else:
-                run = jax.jit(lambda k, s, decide=decide: rollout(k, env, decide, s))
+        for name, code in codes.items():
             start, rows = time.perf_counter(), []
             for k, src in zip(keys, sources, strict=True):
-                rows.append(episode_metrics(jax.device_get(run(k, src))))
+                rows.append(episode_metrics(jax.device_get(run(k, src, code))))
                 bar.set_postfix(policy=name)
                 bar.update(1)
             res = {m: _interval([r[m] for r in rows])

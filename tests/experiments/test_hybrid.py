@@ -10,15 +10,10 @@ import pytest
 from infomarl.cli import main
 from infomarl.experiments.hybrid import (
     FIXED_POLICIES,
-    HybridTask,
     episode_metrics,
     fixed_policy,
-    hybrid_learner_config,
-    make_hybrid_env,
 )
-from infomarl.policies import vm3ac
 from infomarl.policies.hybrid import COMMUNICATE, FOLLOW, HOLD
-from infomarl.tree import take
 
 TINY_TASK = {"num_agents": 2, "num_particles": 32, "max_steps": 10, "macro_steps": 5}
 TINY_LEARNER = {"num_envs": 2, "batch_size": 8, "learning_starts": 8, "hidden": [8]}
@@ -47,17 +42,32 @@ def test_fixed_policies_and_episode_metrics():
         fixed_policy("teleport")
 
 
+# A cost-dominated reward (constant schedule, energy and exposure weighted 20x, no information
+# or error term): the return is -20 x (energy + exposure), so a policy that learned anything
+# spends less than uniform decisions (the learner's first chunk, and the `random` policy).
+COST_REWARD = {"schedule": "constant", "information": 0.0, "error": 0.0, "energy": 20.0,
+               "exposure": 20.0}
+
+
 @pytest.mark.slow
 def test_train_then_evaluate_hybrid_on_the_command_line(tmp_path, capfd):
+    """Train (MASAC, 2 seeds vmapped, 640 decisions) and evaluate through the CLI; the
+    deterministic learned policy spends less than uniform decisions on the same releases."""
     out = tmp_path / "run"
-    assert main(["train", "hybrid", "--algo", "masac", "--steps", "16", "--seeds", "1",
-                 "--task-kwargs", json.dumps(TINY_TASK | {"communication": "full"}),
-                 "--learner-kwargs",
-                 json.dumps(TINY_LEARNER), "--out", str(out), "--no-progress"]) == 0
+    learner = {"num_envs": 4, "batch_size": 32, "learning_starts": 64, "updates_per_step": 4,
+               "hidden": [32]}
+    assert main(["train", "hybrid", "--algo", "masac", "--steps", "640", "--seeds", "2",
+                 "--task-kwargs", json.dumps(TINY_TASK | {"communication": "full",
+                                                         "reward": COST_REWARD}),
+                 "--learner-kwargs", json.dumps(learner), "--out", str(out),
+                 "--no-progress"]) == 0
     assert (out / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
     assert json.loads((out / "hybrid_task.json").read_text())["num_agents"] == 2
+    history = json.loads((out / "train.json").read_text())["history"]
+    start = np.asarray(history[0]["mean_return"], float)  # [seeds]: uniform decisions
+    assert start.shape == (2,) and np.all(np.isfinite(start)) and np.all(start < 0)
     ev = tmp_path / "ev"
-    assert main(["evaluate", "hybrid", str(out), "--episodes", "2", "--out", str(ev)]) == 0
+    assert main(["evaluate", "hybrid", str(out), "--episodes", "4", "--out", str(ev)]) == 0
     summary = json.loads((ev / "hybrid_eval.json").read_text())
     for scenario in ("default", "sparse"):
         res = summary["results"][scenario]
@@ -67,6 +77,8 @@ def test_train_then_evaluate_hybrid_on_the_command_line(tmp_path, capfd):
                     "exposure"} <= set(r)
         assert res["hold"]["messages"]["mean"] == 0.0
         assert res["heuristic+communicate"]["messages"]["mean"] > 0  # full radio reach
+        cost = {name: r["energy"]["mean"] + r["exposure"]["mean"] for name, r in res.items()}
+        assert cost["learned (masac)"] < cost["random"], (scenario, cost)
     assert (ev / "hybrid_eval.png").read_bytes()[:4] == b"\x89PNG"
     assert "| heuristic alone |" in capfd.readouterr().out
     # A checkpoint of another env is refused with a clear message.
@@ -79,28 +91,6 @@ def test_train_then_evaluate_hybrid_on_the_command_line(tmp_path, capfd):
         main(["evaluate", "hybrid", str(other), "--out", str(tmp_path / "x")])
     assert exc.value.code == 2
     assert "hybrid" in capfd.readouterr().err
-
-
-@pytest.mark.slow
-def test_short_training_improves_the_return():
-    # A cost-dominated reward (constant schedule, energy and exposure weighted 20x, no
-    # information or error term): the best decision is QUIET (no cost at all), which the
-    # uniform decisions of the first chunk (learning_starts) take a quarter of the time.
-    # MASAC, 2 seeds vmapped: the deterministic learned policy's return beats that start.
-    reward = {"schedule": "constant", "information": 0.0, "error": 0.0, "energy": 20.0,
-              "exposure": 20.0}
-    env = make_hybrid_env(HybridTask(**TINY_TASK, reward=reward))
-    cfg = hybrid_learner_config("masac", env, 640, {"num_envs": 4, "batch_size": 32,
-                                                    "learning_starts": 64,
-                                                    "updates_per_step": 4, "hidden": [32]})
-    keys = jax.random.split(jax.random.key(0), 2)
-    state, metrics = jax.jit(jax.vmap(vm3ac.make_train(cfg, env)))(keys)
-    start = np.asarray(metrics["mean_return"])[:, 0]  # [seeds], uniform decisions
-    assert np.all(np.isfinite(start)) and np.all(start < 0)
-    for s in range(2):
-        policy = take(state.params.policy, s)
-        learned = float(jnp.mean(vm3ac.evaluate(jax.random.key(1), policy, env, 4)))
-        assert learned > start[s], (s, float(start[s]), learned)
 
 
 @pytest.mark.parametrize("argv", [
