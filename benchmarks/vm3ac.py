@@ -11,11 +11,19 @@
   of ``MPE_STEPS`` env steps per seed (the issue's 10^6 do not fit this CPU), 2 seeds vmapped:
   final mean per-agent return of 50 evaluation episodes per seed (``z = 0`` and ``z*``), and
   throughput after compilation (env steps/s with updates, time per update, VM3-AC / MASAC).
+  VM3-AC runs with both actor architectures (``latent_input="concat"``, the default, and
+  ``"bilinear"``: a latent-free observation trunk shared by the mixture's latents).
 - **SMAX** ``3m`` and ``2s3z`` (JaxMARL, heuristic enemy): win rate of 32 evaluation episodes
   per seed after ``SMAX_STEPS`` env steps per seed, MASAC and VM3-AC (marginal).
+- **Throughput** at the MPE preset (``simple_spread``, 16 envs, 2 updates per iteration,
+  batch 256): after compilation, the median over ``THROUGHPUT_REPEATS`` chunks of 125
+  iterations of the env steps per second with updates and the wall time per update (and per
+  update and seed), for 1 and ``THROUGHPUT_SEEDS`` vmapped seeds; MASAC, and VM3-AC (marginal
+  bound) with the concat and bilinear actors at mixture sizes ``THROUGHPUT_MIXTURES``, each with
+  its ratio to MASAC's time per update at the same number of seeds.
 
-``python -m benchmarks.vm3ac [--parts matrix,mpe,smax]`` prints one JSON line (``python -m
-benchmarks vm3ac`` runs every part).
+``python -m benchmarks.vm3ac [--parts matrix,mpe,smax,throughput]`` prints one JSON line
+(``python -m benchmarks vm3ac`` runs every part).
 """
 
 from __future__ import annotations
@@ -48,6 +56,8 @@ ALGOS = {"masac": ("masac", {}),
 MPE = "MPE_simple_spread_v3"
 MPE_STEPS, MPE_SEEDS = 40_000, 2
 SMAX_STEPS, SMAX_SEEDS = 20_000, 2
+THROUGHPUT_SEEDS, THROUGHPUT_MIXTURES, THROUGHPUT_REPEATS = (1, 4, 8), (2, 4, 8), 3
+PRESETS_MPE_CHUNK = vm3ac.PRESETS["mpe"]["steps_per_chunk"]
 
 
 def _ci95(x) -> list[float]:
@@ -153,17 +163,64 @@ def _mpe() -> dict:
 
     env = jaxmarl.make(MPE, action_type="Continuous")
     out = {"env": MPE, "env_steps_per_seed": MPE_STEPS, "seeds": MPE_SEEDS}
-    for name, (algorithm, extra) in ALGOS.items():
-        if name == "vm3ac_paper":
-            continue  # one compilation fewer: the marginal bound is the default
+    runs = {"masac": ALGOS["masac"], "vm3ac_marginal": ALGOS["vm3ac_marginal"],
+            "vm3ac_marginal_bilinear": ("vm3ac", {"mi_bound": "marginal",
+                                                "latent_input": "bilinear"})}
+    for name, (algorithm, extra) in runs.items():
         cfg = vm3ac.preset("mpe", algorithm, total_steps=MPE_STEPS, buffer_size=MPE_STEPS,
                            learning_starts=5_000, **extra)
         state, rows, timing = _train_timed(cfg, env, MPE_SEEDS)
         out[name] = {**timing, **_evaluate(state, env, MPE_SEEDS, 50),
                      "last_chunk_train_return": [float(x) for x in rows[-1]["mean_return"]]}
-    out["vm3ac_over_masac_time_per_update"] = (
-        out["vm3ac_marginal"]["ms_per_update_per_seed"]
-        / out["masac"]["ms_per_update_per_seed"])
+    for name in ("vm3ac_marginal", "vm3ac_marginal_bilinear"):
+        out[f"{name}_over_masac_time_per_update"] = (
+            out[name]["ms_per_update_per_seed"] / out["masac"]["ms_per_update_per_seed"])
+    return out
+
+
+def _chunk_throughput(cfg, env, seeds: int) -> dict:
+    """Median chunk time after compilation (and two chunks with learning on)."""
+    trainer = vm3ac.make_trainer(cfg, env)
+    chunk = jax.jit(jax.vmap(trainer.chunk))
+    t0 = time.perf_counter()
+    state = jax.jit(jax.vmap(trainer.init))(jax.random.split(jax.random.key(0), seeds))
+    for _ in range(2):  # compilation; learning is on from the second chunk
+        state, m = chunk(state)
+        jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(THROUGHPUT_REPEATS):
+        t1 = time.perf_counter()
+        state, m = chunk(state)
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t1)
+    t = float(np.median(times))
+    updates = cfg.steps_per_chunk * cfg.updates_per_step
+    return {"env_steps_per_s": cfg.steps_per_chunk_total * seeds / t,
+            "ms_per_update": 1e3 * t / updates, "ms_per_update_per_seed": 1e3 * t / updates / seeds,
+            "chunk_s": times, "compile_s": compile_s}
+
+
+def _throughput() -> dict:
+    """Env steps/s with updates and time per update at the MPE preset (see the docstring)."""
+    import jaxmarl
+
+    env = jaxmarl.make(MPE, action_type="Continuous")
+    # Learning from the second chunk on: 1 024 random transitions, a small buffer (the
+    # preset's 10^6 only cost memory here).
+    base = dict(total_steps=10**7, buffer_size=50_000, learning_starts=1_024)
+    out = {"env": MPE, "chunk_iterations": PRESETS_MPE_CHUNK, "repeats": THROUGHPUT_REPEATS}
+    for seeds in THROUGHPUT_SEEDS:
+        res = {"masac": _chunk_throughput(vm3ac.preset("mpe", "masac", **base), env, seeds)}
+        ref = res["masac"]["ms_per_update"]
+        for latent_input in ("concat", "bilinear"):
+            for m in THROUGHPUT_MIXTURES:
+                cfg = vm3ac.preset("mpe", mi_bound="marginal", latent_input=latent_input,
+                                   mixture_size=m, **base)
+                r = _chunk_throughput(cfg, env, seeds)
+                res[f"vm3ac_{latent_input}_mixture{m}"] = {
+                    **r, "time_per_update_over_masac": r["ms_per_update"] / ref}
+        out[f"seeds_{seeds}"] = res
     return out
 
 
@@ -188,7 +245,7 @@ def _smax(maps=("3m", "2s3z")) -> dict:
 def main(argv: list[str] | None = None) -> None:
     global MPE_STEPS, SMAX_STEPS
     parser = argparse.ArgumentParser(prog="python -m benchmarks.vm3ac")
-    parser.add_argument("--parts", default="matrix,mpe,smax")
+    parser.add_argument("--parts", default="matrix,mpe,smax,throughput")
     parser.add_argument("--mpe-steps", type=int, default=MPE_STEPS)
     parser.add_argument("--smax-steps", type=int, default=SMAX_STEPS)
     parser.add_argument("--smax-maps", default="3m,2s3z")
@@ -203,6 +260,8 @@ def main(argv: list[str] | None = None) -> None:
         figures["mpe"] = _mpe()
     if "smax" in parts:
         figures["smax"] = _smax(tuple(args.smax_maps.split(",")))
+    if "throughput" in parts:
+        figures["throughput"] = _throughput()
     figures["total_s"] = time.perf_counter() - start
     emit("vm3ac", figures)
 

@@ -15,10 +15,12 @@ import jax.numpy as jnp
 from infomarl._validation import check_positive_int
 from infomarl.types import Array, PRNGKey
 
-__all__ = ["mlp", "Actor", "Critic", "VariationalQ", "LOG_STD_MIN", "LOG_STD_MAX"]
+__all__ = ["mlp", "Actor", "Critic", "VariationalQ", "LOG_STD_MIN", "LOG_STD_MAX",
+           "LATENT_INPUTS"]
 
 LOG_STD_MIN = -5.0
 LOG_STD_MAX = 2.0
+LATENT_INPUTS = ("concat", "bilinear")
 
 
 class _ReLU(eqx.Module):
@@ -46,14 +48,20 @@ def mlp(in_size: int, out_size: int, hidden: tuple[int, ...], *, key: PRNGKey) -
     Raises:
         ValueError: no hidden layer, a width that is not a positive integer, or mixed widths.
     """
+    width, depth = _widths(hidden)
+    return eqx.nn.MLP(int(in_size), int(out_size), width, depth,
+                      activation=_ReLU(), final_activation=_Identity(), key=key)
+
+
+def _widths(hidden: tuple[int, ...]) -> tuple[int, int]:
+    """``(width, number of layers)`` of validated hidden widths (see :func:`mlp`)."""
     hidden = tuple(hidden)
     if not hidden:
         raise ValueError("`hidden` must list at least one layer width")
     hidden = tuple(check_positive_int("hidden", h) for h in hidden)
     if len(set(hidden)) != 1:
         raise ValueError(f"`hidden` widths must be equal (equinox.nn.MLP), got {hidden}")
-    return eqx.nn.MLP(int(in_size), int(out_size), hidden[0], len(hidden),
-                      activation=_ReLU(), final_activation=_Identity(), key=key)
+    return hidden[0], len(hidden)
 
 
 def _gaussian_head(out: Array, dim: int) -> tuple[Array, Array]:
@@ -64,10 +72,24 @@ def _gaussian_head(out: Array, dim: int) -> tuple[Array, Array]:
 class Actor(eqx.Module):
     """Policy network ``pi(a | o, z)`` of one agent.
 
-    The output is ``net([o, z]) + latent_head(z)``: besides entering the MLP, the latent has a
-    linear path straight to the logits / means, so a latent value can move the action
-    distribution whatever the hidden activations do (with ``z`` one-hot, ``latent_head`` is a
-    table of per-latent offsets).
+    Two ways for the latent to enter (``latent_input``):
+
+    - ``"concat"`` (default): ``net([o, z]) + latent_head @ z``: the latent is an input of the
+      MLP and also has a linear path straight to the logits / means, so a latent value can
+      move the action distribution whatever the hidden activations do (with ``z`` one-hot,
+      ``latent_head`` is a table of per-latent offsets).
+    - ``"bilinear"``: a latent-free trunk ``h = relu(trunk(o))`` (all hidden layers) and a
+      head affine in ``z`` with coefficients linear in ``h``: ``out = c + T z`` where
+      ``[c, vec(T)] = out_layer(h)`` (one linear layer ``width -> out * (1 + latent_dim)``)
+      and ``T`` gets ``latent_head`` added. A bilinear layer in ``(h, z)``; the FiLM head
+      ``W (h * (1 + G z)) + b + L z`` is the special case ``T = W diag(h) G + L``. ``c`` and
+      ``T`` are computed once per observation, so the distributions under many latents (the
+      mixture of the marginal MI bound) cost one trunk pass plus one ``[out, latent_dim]``
+      matrix-vector product per latent.
+
+    The call splits as ``actor(o, z) == actor.head(actor.features(o), z)``: ``features`` is
+    the part that does not depend on ``z`` (the raw observation for ``"concat"``; ``[c,
+    vec(T)]`` for ``"bilinear"``), to be computed once and shared across latents.
 
     Args:
         obs_dim: length of the (flattened) observation ``o``.
@@ -76,37 +98,108 @@ class Actor(eqx.Module):
         action_dim: options ``n`` (discrete) or action length ``d`` (continuous).
         discrete: categorical (``True``) or Gaussian before a tanh squashing (``False``).
         hidden: hidden widths.
+        latent_input: ``"concat"`` or ``"bilinear"`` (keyword-only).
         key: initialisation key.
 
     Calling ``actor(obs[obs_dim], z[latent_dim])`` gives logits ``[n]`` (discrete) or
     ``(mean[d], log_std[d])`` of the pre-tanh Gaussian (continuous).
+
+    Raises:
+        ValueError: an unknown ``latent_input``.
     """
 
     net: eqx.nn.MLP
     latent_head: Array
+    out_layer: eqx.nn.Linear | None
     action_dim: int = eqx.field(static=True)
     discrete: bool = eqx.field(static=True)
+    latent_size: int = eqx.field(static=True)
+    latent_input: str = eqx.field(static=True)
 
     def __init__(self, obs_dim: int, latent_dim: int, action_dim: int, discrete: bool,
-                 hidden: tuple[int, ...] = (64, 64), *, key: PRNGKey):
+                 hidden: tuple[int, ...] = (64, 64), *, latent_input: str = "concat",
+                 key: PRNGKey):
+        if latent_input not in LATENT_INPUTS:
+            raise ValueError(f"unknown `latent_input` {latent_input!r}; choose from "
+                             f"{LATENT_INPUTS}")
         self.action_dim, self.discrete = int(action_dim), bool(discrete)
-        out = self.action_dim if self.discrete else 2 * self.action_dim
-        key_net, key_head = jax.random.split(key)
-        self.net = mlp(obs_dim + latent_dim, out, hidden, key=key_net)
+        self.latent_size, self.latent_input = int(latent_dim), latent_input
+        out = self.out_size
+        # Two keys for "concat": the same initialisation as before the option existed.
+        key_net, key_head, *key_out = jax.random.split(key, 2 if latent_input == "concat" else 3)
         scale = 1.0 / max(latent_dim, 1) ** 0.5
         self.latent_head = scale * jax.random.normal(key_head, (out, int(latent_dim)))
+        if latent_input == "concat":
+            self.net = mlp(obs_dim + latent_dim, out, hidden, key=key_net)
+            self.out_layer = None
+            return
+        width, layers = _widths(hidden)
+        # The trunk: every hidden layer, ReLU after the last one too (``depth`` counts the
+        # hidden layers after the first linear map).
+        self.net = eqx.nn.MLP(int(obs_dim), width, width, layers - 1, activation=_ReLU(),
+                              final_activation=_ReLU(), key=key_net)
+        self.out_layer = eqx.nn.Linear(width, out * (1 + int(latent_dim)), key=key_out[0])
 
     @property
     def in_size(self) -> int:
         """``obs_dim + latent_dim``."""
-        return self.net.in_size
+        return self.net.in_size + (self.latent_size if self.latent_input == "bilinear" else 0)
 
-    def __call__(self, obs: Array, z: Array):
+    @property
+    def out_size(self) -> int:
+        """Length of the raw output: ``n`` (discrete) or ``2 d`` (mean and log std)."""
+        return self.action_dim if self.discrete else 2 * self.action_dim
+
+    @property
+    def feature_size(self) -> int:
+        """Length of :meth:`features`: ``obs_dim`` (``"concat"``) or
+        ``out_size * (1 + latent_dim)`` (``"bilinear"``)."""
+        if self.latent_input == "concat":
+            return self.net.in_size - self.latent_size
+        return self.out_size * (1 + self.latent_size)
+
+    def features(self, obs: Array) -> Array:
+        """The latent-free part of the call: ``obs [obs_dim]`` -> ``[feature_size]``."""
+        obs = jnp.ravel(obs)
+        if self.latent_input == "concat":
+            return obs
+        out = self.out_layer(self.net(obs))  # [c, vec(T)]: [out * (1 + Z)]
+        # + [0, vec(latent_head)] as a plain sum (``.at[].add`` is a scatter, slow once vmapped).
+        return out + jnp.concatenate([jnp.zeros(self.out_size, out.dtype),
+                                      jnp.ravel(self.latent_head)])
+
+    def head(self, feats: Array, z: Array):
+        """Distribution parameters from ``features(o) [feature_size]`` and ``z [latent_dim]``:
+        logits ``[n]`` or ``(mean[d], log_std[d])``."""
         z = jnp.ravel(z)
-        out = self.net(jnp.concatenate([jnp.ravel(obs), z])) + self.latent_head @ z
+        if self.latent_input == "concat":
+            out = self.net(jnp.concatenate([feats, z])) + self.latent_head @ z
+        else:
+            k = self.out_size
+            out = feats[:k] + feats[k:].reshape(k, self.latent_size) @ z
+        return self._split(out)
+
+    def heads(self, feats: Array, zs: Array):
+        """:meth:`head` at every latent of ``zs [M, latent_dim]``: logits ``[M, n]`` or
+        ``(mean[M, d], log_std[M, d])``: the values of a vmap of :meth:`head` over ``zs``.
+        The bilinear head is written as one ``[out, Z] x [Z, M]`` product, which stays a
+        matrix product once batched over transitions and seeds (a broadcast-and-sum form
+        of it was 5x slower on a CPU)."""
+        if self.latent_input == "concat":
+            return jax.vmap(lambda z: self.head(feats, z))(zs)
+        k = self.out_size
+        out = feats[None, :k] + jnp.einsum("oz,mz->mo", feats[k:].reshape(k, self.latent_size),
+                                           zs)
+        return self._split(out)
+
+    def _split(self, out: Array):
         if self.discrete:
             return out
-        return _gaussian_head(out, self.action_dim)
+        return out[..., :self.action_dim], jnp.clip(out[..., self.action_dim:], LOG_STD_MIN,
+                                                    LOG_STD_MAX)
+
+    def __call__(self, obs: Array, z: Array):
+        return self.head(self.features(obs), z)
 
 
 class Critic(eqx.Module):

@@ -1,10 +1,13 @@
-"""The equinox networks: output shapes, Gaussian heads, the latent's direct path, bad widths."""
+"""The equinox networks: output shapes, Gaussian heads, the latent's direct path, the bilinear
+actor's shared trunk, bad widths."""
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
+from infomarl.envs.spec import EnvSpec
 from infomarl.policies.networks import (
     LOG_STD_MAX,
     LOG_STD_MIN,
@@ -13,6 +16,8 @@ from infomarl.policies.networks import (
     VariationalQ,
     mlp,
 )
+from infomarl.policies.vm3ac import losses as L
+from infomarl.policies.vm3ac.policy import Sample, init_policy
 
 
 def test_mlp_is_an_equinox_mlp_and_matches_a_hand_forward_pass(key):
@@ -71,3 +76,54 @@ def test_vmap_builds_an_ensemble(key):
 def test_bad_hidden_widths(key, hidden):
     with pytest.raises(ValueError, match="hidden"):
         mlp(2, 2, hidden, key=key)
+
+
+def test_bilinear_actor_shares_its_trunk_across_latents(key):
+    """The bilinear actor: the trunk does not see ``z``; the output is ``c + T z`` with
+    ``[c, vec(T)]`` linear in the trunk's features (plus the latent head in ``T``); the
+    distribution under each latent is the same whether the actor is called per latent or from
+    the features computed once, and the marginal-bound pieces (``mixture_probs``,
+    ``policy_entropies``) agree with per-latent calls. An unknown ``latent_input`` is
+    refused."""
+    with pytest.raises(ValueError, match="latent_input"):
+        Actor(3, 2, 4, True, (8,), latent_input="film", key=key)
+    actor = Actor(3, 2, 4, False, (8, 8), latent_input="bilinear", key=key)
+    assert (actor.in_size, actor.feature_size) == (5, 8 * 3)
+    obs, zs = jnp.array([0.3, -1.0, 2.0]), jax.random.normal(key, (5, 2))
+    feats, h = actor.features(obs), actor.net(obs)
+    assert feats.shape == (24,) and bool(jnp.all(h >= 0))  # the trunk ends with a ReLU
+    lin = actor.out_layer(h)
+    c, t = lin[:8], lin[8:].reshape(8, 2) + actor.latent_head
+    for z in zs:
+        out = c + t @ z  # by hand
+        by_hand = (out[:4], jnp.clip(out[4:], LOG_STD_MIN, LOG_STD_MAX))
+        for a, b, ref in zip(actor(obs, z), actor.head(feats, z), by_hand, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(a, ref, rtol=1e-5, atol=1e-5)
+    # The latent moves the distribution.
+    assert not jnp.allclose(actor(obs, zs[0])[0], actor(obs, zs[1])[0])
+
+    spec = EnvSpec(("agent_0", "agent_1"), 3, 6, False, True, 4)
+    pol = init_policy(key, spec, 3, "categorical", (8,), "bilinear")
+    o, zs = jax.random.normal(key, (2, 3)), jnp.eye(3)
+    per_call = jnp.stack([jax.nn.softmax(pol.dist(o, z)) for z in zs])
+    np.testing.assert_allclose(L.mixture_probs(pol, o, zs, None), per_call, rtol=1e-5,
+                               atol=1e-7)
+    p = per_call.mean(0)
+    smp = Sample(jnp.zeros(2, jnp.int32), jnp.zeros((2, 4)), jnp.zeros((2, 4)), jnp.zeros(2),
+                 jnp.zeros(2))
+    h = L.policy_entropies(pol, o, zs[0], zs, jnp.full(3, -jnp.log(3.0)), smp, "marginal")
+    np.testing.assert_allclose(h, -jnp.sum(p * jnp.log(p), -1), rtol=1e-5)
+
+
+def test_concat_actor_keeps_its_initialisation(key):
+    """``latent_input="concat"`` (the default) draws the same weights as before the option
+    existed: the MLP from the first of two keys, the latent head from the second."""
+    actor = Actor(5, 3, 4, True, (8,), key=key)
+    key_net, key_head = jax.random.split(key)
+    ref = mlp(8, 4, (8,), key=key_net)
+    for a, b in zip(jax.tree.leaves(actor.net), jax.tree.leaves(ref), strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(actor.latent_head,
+                                  jax.random.normal(key_head, (4, 3)) / 3 ** 0.5)
+    assert actor.out_layer is None and actor.feature_size == 5

@@ -113,6 +113,7 @@ def test_shared_seed_gives_every_agent_the_same_latent():
     ({"hidden": (8, 16)}, "hidden"), ({"bootstrap": "sometimes"}, "bootstrap"),
     ({"batch_size": 128, "buffer_size": 64}, "buffer_size"),
     ({"mi_bound": "exact"}, "mi_bound"), ({"latent": "uniform"}, "latent"),
+    ({"latent_input": "sum"}, "latent_input"),
     ({"latent": "categorical", "num_latents": 1}, "num_latents"),
     ({"reward_scale": 0.0}, "reward_scale"), ({"actor_every": 0}, "actor_every"),
     ({"q_steps": 0}, "q_steps"), ({"beta_mi_end": -1.0}, "beta_mi_end"),

@@ -41,6 +41,7 @@ from infomarl.checkpoint import CheckpointError, load_checkpoint, read_header, s
 from infomarl.envs.spec import EnvSpec, env_spec
 from infomarl.policies.vm3ac.config import (
     BOOTSTRAP_MODES,
+    LATENT_INPUTS,
     LATENTS,
     MI_BOUNDS,
     PRESETS,
@@ -86,7 +87,7 @@ from infomarl.policies.vm3ac.train import (
 )
 
 __all__ = [
-    "VM3ACConfig", "masac_config", "preset", "PRESETS", "MI_BOUNDS", "LATENTS",
+    "VM3ACConfig", "masac_config", "preset", "PRESETS", "MI_BOUNDS", "LATENTS", "LATENT_INPUTS",
     "BOOTSTRAP_MODES", "EnvSpec", "env_spec", "Policy", "Params", "OptStates", "TrainState",
     "Trainer", "Sample", "init_params", "make_trainer", "make_train", "choose_latent", "act",
     "shared_latent", "draw_latent", "mixture_latents", "sample_actions", "sample_from_noise",

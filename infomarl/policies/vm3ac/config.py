@@ -8,8 +8,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from infomarl.policies.networks import LATENT_INPUTS
+
 __all__ = ["VM3ACConfig", "masac_config", "preset", "PRESETS", "MI_BOUNDS", "LATENTS",
-           "BOOTSTRAP_MODES", "ALGORITHMS"]
+           "LATENT_INPUTS", "BOOTSTRAP_MODES", "ALGORITHMS"]
 
 BOOTSTRAP_MODES = ("auto", "truncation", "termination")
 MI_BOUNDS = ("paper", "marginal")
@@ -97,6 +99,13 @@ class VM3ACConfig:
         num_latents: values of a categorical ``z`` (>= 2).
         mixture_size: ``K`` extra latent draws of the marginal ``H(a^j | s)`` (Gaussian
             latents; a categorical latent's marginal is exact over its values).
+        latent_input: how ``z`` enters the actors (see
+            :class:`~infomarl.policies.networks.Actor`): ``"concat"`` (default; ``z`` is an
+            input of the actor MLP, so every latent of the marginal bound's mixture costs a
+            whole actor pass, forward and backward) or ``"bilinear"`` (a latent-free trunk
+            over the observation, computed once per transition and agent, and a head
+            ``c(h) + T(h) z`` affine in ``z`` with coefficients linear in the trunk's
+            features ``h``: a mixture latent costs one ``[out, z_size]`` product).
         hidden: hidden widths of every network (one width, repeated).
         bootstrap: how episode ends are read: ``"termination"`` (no bootstrap),
             ``"truncation"`` (always bootstrap: pure time limits, as in JaxMARL's MPE), or
@@ -133,6 +142,7 @@ class VM3ACConfig:
     latent_dim: int = 8
     num_latents: int = 8
     mixture_size: int = 8
+    latent_input: str = "concat"
     hidden: tuple[int, ...] = (64, 64)
     bootstrap: str = "auto"
 
@@ -192,6 +202,9 @@ class VM3ACConfig:
                              f"{BOOTSTRAP_MODES}")
         if self.mi_bound not in MI_BOUNDS:
             raise ValueError(f"unknown `mi_bound` {self.mi_bound!r}; choose from {MI_BOUNDS}")
+        if self.latent_input not in LATENT_INPUTS:
+            raise ValueError(f"unknown `latent_input` {self.latent_input!r}; choose from "
+                             f"{LATENT_INPUTS}")
         if self.latent not in LATENTS:
             raise ValueError(f"unknown `latent` {self.latent!r}; choose from {LATENTS}")
         if self.latent == "categorical" and self.num_latents < 2:

@@ -75,29 +75,42 @@ def log_q(qnets: VariationalQ, state: Array, sample: Sample, discrete: bool) -> 
     return gaussian_logpdf(sample.pre, mean, log_std)
 
 
-def mixture_probs(policy: Policy, obs: Array, zs: Array, mask: Array | None) -> Array:
-    """``pi^j(. | o^j, z_m)`` at every mixture latent: ``[M, N, n]``."""
-    return jax.vmap(lambda z: jax.nn.softmax(policy.dist(obs, z, mask)))(zs)
+def mixture_probs(policy: Policy, obs: Array, zs: Array, mask: Array | None, *,
+                  features: Array | None = None) -> Array:
+    """``pi^j(. | o^j, z_m)`` at every mixture latent: ``[M, N, n]``.
+
+    Args:
+        obs: ``[N, obs_dim]``; zs: ``[M, z_size]``; mask: ``[N, n]`` or ``None``;
+        features: ``policy.features(obs) [N, F]`` if already computed. Either way the
+            latent-free part of the actors runs once for all ``M`` latents.
+    """
+    feats = policy.features(obs) if features is None else features
+    return jax.nn.softmax(policy.dists_from_features(feats, zs, mask))
 
 
 def policy_entropies(policy: Policy, obs: Array, z: Array, zs: Array, log_w: Array,
-                     sample: Sample, bound: str, mask: Array | None = None) -> Array:
+                     sample: Sample, bound: str, mask: Array | None = None, *,
+                     features: Array | None = None) -> Array:
     """``H_j`` of the bound, per agent ``[N]`` (see the module docstring).
 
     Args:
         obs: ``[N, obs_dim]``; z: the sample's own latent ``[z_size]``;
         zs, log_w: mixture latents ``[M, z_size]`` and log weights ``[M]``;
         sample: the joint action drawn under ``z`` (continuous estimates use its ``u``);
-        bound: ``"paper"`` or ``"marginal"``.
+        bound: ``"paper"`` or ``"marginal"``;
+        features: ``policy.features(obs) [N, F]`` if already computed (shared with the
+            sample's own draw), else ``None``.
     """
+    feats = policy.features(obs) if features is None else features
     if policy.discrete:
         if bound == "paper":
-            return entropy(policy.dist(obs, z, mask))
-        p = jnp.einsum("m,mnk->nk", jnp.exp(log_w), mixture_probs(policy, obs, zs, mask))
+            return entropy(policy.dist_from_features(feats, z, mask))
+        p = jnp.einsum("m,mnk->nk", jnp.exp(log_w),
+                       mixture_probs(policy, obs, zs, mask, features=feats))
         return -jnp.sum(_xlogx(p), axis=-1)
     if bound == "paper":
         return -sample.logp_mi
-    mean, log_std = jax.vmap(lambda zz: policy.dist(obs, zz))(zs)  # [M, N, d]
+    mean, log_std = policy.dists_from_features(feats, zs)  # [M, N, d]
     lp = gaussian_logpdf(sample.pre[None], mean, log_std)  # [M, N]
     return -jax.scipy.special.logsumexp(lp + log_w[:, None], axis=0)
 
@@ -172,7 +185,8 @@ def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, ob
     n = obs.shape[1]
 
     def one(o, s, zz, zm, lw, idx, m):
-        logits = policy.dist(o, zz, m)
+        feats = policy.features(o)  # once, for the sample's latent and every mixture latent
+        logits = policy.dist_from_features(feats, zz, m)
         k = logits.shape[-1]
         logp = jax.nn.log_softmax(logits)  # [N, K]
         base = jax.nn.one_hot(idx, k, dtype=jnp.float32)  # [N, K]
@@ -191,7 +205,8 @@ def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, ob
             if bound == "paper":
                 value = value - beta * logp
             else:
-                p = jnp.einsum("m,mnk->nk", jnp.exp(lw), mixture_probs(policy, o, zm, m))
+                p = jnp.einsum("m,mnk->nk", jnp.exp(lw),
+                               mixture_probs(policy, o, zm, m, features=feats))
                 extra = -beta * jnp.sum(-_xlogx(p))
         return -jnp.sum(jnp.exp(logp) * value) + extra
 
@@ -214,11 +229,12 @@ def actor_loss_continuous(policy: Policy, critics: Critic, qnets: VariationalQ, 
         noise: ``[B, N, d]`` standard normal draws.
     """
     def one(o, s, zz, zm, lw, eps):
-        smp = sample_from_noise(policy, o, zz, eps)
+        feats = policy.features(o)  # once, for the sample's latent and every mixture latent
+        smp = sample_from_noise(policy, o, zz, eps, features=feats)
         value = (reward_weight * jnp.min(q_values(critics, s, smp.enc))
                  - alpha * jnp.sum(smp.logp))
         if use_mi:
-            h = policy_entropies(policy, o, zz, zm, lw, smp, bound)
+            h = policy_entropies(policy, o, zz, zm, lw, smp, bound, features=feats)
             value = value + beta * jnp.sum(mi_bound_terms(h, log_q(qnets, s, smp, False)))
         return -value
 

@@ -63,14 +63,33 @@ class Policy(eqx.Module):
         """Alias of :attr:`z_size` (the latent input's length)."""
         return self.z_size
 
+    def features(self, obs: Array) -> Array:
+        """The latent-free part of every actor (:meth:`Actor.features
+        <infomarl.policies.networks.Actor.features>`): ``[N, obs_dim]`` -> ``[N, F]``. Compute
+        it once and pass it to :meth:`dist_from_features` for each latent."""
+        return eqx.filter_vmap(lambda actor, o: actor.features(o))(self.actors, obs)
+
+    def dist_from_features(self, feats: Array, z: Array, mask: Array | None = None):
+        """:meth:`dist` from ``features(obs) [N, F]``: the same outputs."""
+        out = eqx.filter_vmap(lambda actor, h: actor.head(h, z))(self.actors, feats)
+        if self.discrete and mask is not None:
+            out = jnp.where(mask, out, MASK_LOGIT)
+        return out
+
+    def dists_from_features(self, feats: Array, zs: Array, mask: Array | None = None):
+        """:meth:`dist_from_features` at every latent of ``zs [M, z_size]``: logits
+        ``[M, N, n]`` or ``(mean, log_std)`` each ``[M, N, d]``."""
+        out = eqx.filter_vmap(lambda actor, h: actor.heads(h, zs), out_axes=1)(self.actors,
+                                                                                feats)
+        if self.discrete and mask is not None:
+            out = jnp.where(mask[None], out, MASK_LOGIT)
+        return out
+
     def dist(self, obs: Array, z: Array, mask: Array | None = None):
         """Distribution parameters for observations ``[N, obs_dim]``, one ``z[z_size]`` and
         optional available-action masks ``[N, n]``: logits ``[N, n]`` (unavailable actions
         at ``MASK_LOGIT``) or ``(mean, log_std)`` each ``[N, d]``."""
-        out = eqx.filter_vmap(lambda actor, o: actor(o, z))(self.actors, obs)
-        if self.discrete and mask is not None:
-            out = jnp.where(mask, out, MASK_LOGIT)
-        return out
+        return self.dist_from_features(self.features(obs), z, mask)
 
     def zero_latent(self) -> Array:
         """The ``z = 0`` execution latent: zeros (Gaussian) or the first value (one-hot)."""
@@ -87,10 +106,13 @@ class Policy(eqx.Module):
 
 
 def init_policy(key: PRNGKey, spec: EnvSpec, z_size: int, latent: str,
-                hidden: tuple[int, ...]) -> Policy:
-    """Fresh actors for ``spec`` (one per agent, stacked)."""
+                hidden: tuple[int, ...], latent_input: str = "concat") -> Policy:
+    """Fresh actors for ``spec`` (one per agent, stacked); ``latent_input``: how ``z``
+    enters each actor (``"concat"`` or ``"bilinear"``, see
+    :class:`~infomarl.policies.networks.Actor`)."""
     actors = eqx.filter_vmap(lambda k: Actor(spec.obs_dim, z_size, spec.action_dim,
-                                             spec.discrete, hidden, key=k))(
+                                             spec.discrete, hidden, latent_input=latent_input,
+                                             key=k))(
         jax.random.split(key, spec.num_agents))
     return Policy(actors, jnp.zeros(z_size, jnp.float32), jnp.zeros((), jnp.float32), spec.agents,
                   spec.discrete, latent, int(z_size), spec.low, spec.high)
@@ -174,7 +196,7 @@ def tanh_log_det(u: Array) -> Array:
 
 
 def sample_from_noise(policy: Policy, obs: Array, z: Array, noise: Array,
-                      mask: Array | None = None) -> Sample:
+                      mask: Array | None = None, *, features: Array | None = None) -> Sample:
     """A joint action from explicit noise (reparameterized; differentiable for Box actions).
 
     Args:
@@ -184,9 +206,13 @@ def sample_from_noise(policy: Policy, obs: Array, z: Array, noise: Array,
         noise: discrete: ``[N]`` uniform ``(0, 1)`` draws (inverse-CDF sampling); continuous:
             ``[N, d]`` standard normal draws.
         mask: ``[N, n]`` available actions (discrete), or ``None``.
+        features: ``policy.features(obs) [N, F]`` when already computed (shared with other
+            latents), else ``None``.
     """
+    if features is None:
+        features = policy.features(obs)
     if policy.discrete:
-        logits = policy.dist(obs, z, mask)
+        logits = policy.dist_from_features(features, z, mask)
         logp_all = jax.nn.log_softmax(logits)
         cdf = jnp.cumsum(jnp.exp(logp_all), axis=-1)
         index = jnp.minimum(jnp.sum(cdf < noise[:, None] * cdf[:, -1:], axis=-1),
@@ -194,7 +220,7 @@ def sample_from_noise(policy: Policy, obs: Array, z: Array, noise: Array,
         onehot = jax.nn.one_hot(index, logits.shape[-1], dtype=jnp.float32)
         logp = jnp.sum(onehot * logp_all, axis=-1)
         return Sample(index.astype(jnp.int32), onehot, onehot, logp, logp)
-    mean, log_std = policy.dist(obs, z)
+    mean, log_std = policy.dist_from_features(features, z)
     u = mean + jnp.exp(log_std) * noise
     logp_u = gaussian_logpdf(u, mean, log_std)
     logp = logp_u - tanh_log_det(u)

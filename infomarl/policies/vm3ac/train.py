@@ -77,7 +77,8 @@ def init_params(key: PRNGKey, config: VM3ACConfig, spec: EnvSpec) -> Params:
     """Fresh parameters for ``spec`` (actors per agent, twin critics, q per agent)."""
     key_actor, key_critic, key_q = jax.random.split(key, 3)
     n, a = spec.num_agents, spec.action_dim
-    policy = init_policy(key_actor, spec, config.z_size, config.latent, config.hidden)
+    policy = init_policy(key_actor, spec, config.z_size, config.latent, config.hidden,
+                         config.latent_input)
     critics = eqx.filter_vmap(lambda k: Critic(spec.state_dim, n * a, config.hidden, key=k))(
         jax.random.split(key_critic, 2))
     qnets = eqx.filter_vmap(lambda k: VariationalQ(spec.state_dim, n, a, spec.discrete,
