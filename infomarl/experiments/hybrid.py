@@ -252,9 +252,9 @@ def evaluate_policies(key, env: HybridPlumeSearch, policies: dict, episodes: int
         key: PRNG key (releases and episode keys; the same for every policy).
         env: the hybrid env.
         policies: name -> ``decide(key, obs[A, D]) -> decisions[A]`` (e.g.
-            :func:`learned_policy`), or the name of one of :data:`FIXED_POLICIES`. Every
-            policy runs in one compiled rollout (a :class:`LearnedPolicy`'s weights are its
-            arguments, so trained actors of one architecture do not recompile).
+            :func:`learned_policy`), or the name of one of :data:`FIXED_POLICIES`. All of
+            them run in one rollout compiled once per call (a :class:`LearnedPolicy`'s
+            weights are arguments of it, not constants compiled in).
         episodes: releases.
         scenario: the named scenario ``env`` was built on (its release box).
 

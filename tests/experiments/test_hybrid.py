@@ -10,13 +10,16 @@ import pytest
 from infomarl.cli import main
 from infomarl.experiments.hybrid import (
     FIXED_POLICIES,
+    HybridTask,
     episode_metrics,
+    evaluate_policies,
     fixed_policy,
+    learned_policy,
+    make_hybrid_env,
 )
 from infomarl.policies.hybrid import COMMUNICATE, FOLLOW, HOLD
 
 TINY_TASK = {"num_agents": 2, "num_particles": 32, "max_steps": 10, "macro_steps": 5}
-TINY_LEARNER = {"num_envs": 2, "batch_size": 8, "learning_starts": 8, "hidden": [8]}
 
 
 def test_fixed_policies_and_episode_metrics():
@@ -91,6 +94,14 @@ def test_train_then_evaluate_hybrid_on_the_command_line(tmp_path, capfd):
         main(["evaluate", "hybrid", str(other), "--out", str(tmp_path / "x")])
     assert exc.value.code == 2
     assert "hybrid" in capfd.readouterr().err
+
+
+def test_evaluation_rejects_unknown_policies():
+    env = make_hybrid_env(HybridTask(**TINY_TASK))
+    with pytest.raises(ValueError, match="unknown fixed policies"):
+        evaluate_policies(jax.random.key(0), env, {"mine": "teleport"}, 1, progress=False)
+    with pytest.raises(TypeError, match="vm3ac.Policy"):
+        learned_policy(object())
 
 
 @pytest.mark.parametrize("argv", [
