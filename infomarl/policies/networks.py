@@ -65,7 +65,7 @@ def _widths(hidden: tuple[int, ...]) -> tuple[int, int]:
 
 
 def _gaussian_head(out: Array, dim: int) -> tuple[Array, Array]:
-    mean, log_std = out[:dim], out[dim:]
+    mean, log_std = out[..., :dim], out[..., dim:]
     return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
@@ -195,8 +195,7 @@ class Actor(eqx.Module):
     def _split(self, out: Array):
         if self.discrete:
             return out
-        return out[..., :self.action_dim], jnp.clip(out[..., self.action_dim:], LOG_STD_MIN,
-                                                    LOG_STD_MAX)
+        return _gaussian_head(out, self.action_dim)
 
     def __call__(self, obs: Array, z: Array):
         return self.head(self.features(obs), z)

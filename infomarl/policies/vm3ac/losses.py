@@ -101,6 +101,8 @@ def policy_entropies(policy: Policy, obs: Array, z: Array, zs: Array, log_w: Arr
         features: ``policy.features(obs) [N, F]`` if already computed (shared with the
             sample's own draw), else ``None``.
     """
+    if not policy.discrete and bound == "paper":
+        return -sample.logp_mi
     feats = policy.features(obs) if features is None else features
     if policy.discrete:
         if bound == "paper":
@@ -108,8 +110,6 @@ def policy_entropies(policy: Policy, obs: Array, z: Array, zs: Array, log_w: Arr
         p = jnp.einsum("m,mnk->nk", jnp.exp(log_w),
                        mixture_probs(policy, obs, zs, mask, features=feats))
         return -jnp.sum(_xlogx(p), axis=-1)
-    if bound == "paper":
-        return -sample.logp_mi
     mean, log_std = policy.dists_from_features(feats, zs)  # [M, N, d]
     lp = gaussian_logpdf(sample.pre[None], mean, log_std)  # [M, N]
     return -jax.scipy.special.logsumexp(lp + log_w[:, None], axis=0)
