@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import equinox as eqx
 import gymnasium
 import jax
 import numpy as np
@@ -11,6 +12,19 @@ from infomarl.envs.base import Box, Discrete, MultiAgentEnv
 from infomarl.envs.spec import EnvSpec, VectorStep, convert_space, env_spec
 
 __all__ = ["to_pettingzoo", "JaxParallelEnv", "from_pettingzoo", "PettingZooEnv"]
+
+
+# One compiled reset/step per env *value*: the env is an argument (its arrays traced, its static
+# fields part of the cache key), so every wrapper of an equal env shares the compilation
+# instead of each wrapper jitting a fresh closure.
+@eqx.filter_jit
+def _reset(env, key):
+    return env.reset(key)
+
+
+@eqx.filter_jit
+def _step(env, key, state, actions):
+    return env.step_env(key, state, actions)
 
 
 def _gym_space(space):
@@ -24,8 +38,10 @@ def _gym_space(space):
 class JaxParallelEnv(ParallelEnv):
     """A PettingZoo ``ParallelEnv`` around a JAX :class:`MultiAgentEnv`.
 
-    The JAX core runs jitted; observations, rewards and infos come back as numpy. Episodes
-    end by truncation at the env's ``max_steps`` (``agents`` becomes empty). ``reset(seed)``
+    The JAX core runs jitted, compiled once per env structure (wrappers of equal envs, e.g. one
+    per episode or per test, share the compiled reset and step); observations, rewards and
+    infos come back as numpy. Episodes end by truncation at the env's ``max_steps``
+    (``agents`` becomes empty). ``reset(seed)``
     seeds a PRNG key; every later key is split from it, so a seed fixes the whole episode.
     """
 
@@ -38,8 +54,6 @@ class JaxParallelEnv(ParallelEnv):
         self.possible_agents = list(env.agents)
         self.agents = []
         self.render_mode = None
-        self._reset = jax.jit(lambda key: env.reset(key))
-        self._step = jax.jit(lambda key, state, actions: env.step_env(key, state, actions))
         self._state = None
         self._key = None
         # One space object per agent, returned on every call (as PettingZoo expects).
@@ -57,7 +71,7 @@ class JaxParallelEnv(ParallelEnv):
         if seed is None:
             seed = int(np.random.SeedSequence().generate_state(1)[0])
         self._key, key = jax.random.split(jax.random.key(int(seed)))
-        obs, self._state = self._reset(key)
+        obs, self._state = _reset(self.env, key)
         self.agents = list(self.possible_agents)
         return ({a: np.asarray(obs[a]) for a in self.agents},
                 {a: {} for a in self.agents})
@@ -76,7 +90,7 @@ class JaxParallelEnv(ParallelEnv):
         jax_actions = {a: np.asarray(actions[a]).astype(self.action_space(a).dtype)
                        for a in self.agents}
         self._key, key = jax.random.split(self._key)
-        obs, self._state, rewards, dones, infos = self._step(key, self._state, jax_actions)
+        obs, self._state, rewards, dones, infos = _step(self.env, key, self._state, jax_actions)
         done = bool(dones["__all__"])
         agents = list(self.agents)
         obs = {a: np.asarray(obs[a]) for a in agents}

@@ -26,7 +26,7 @@ from infomarl.experiments.train import (
 
 LEARNER = {"num_envs": 2, "steps_per_chunk": 4, "batch_size": 8, "buffer_size": 64,
            "learning_starts": 8, "hidden": [8], "updates_per_step": 1, "actor_every": 1}
-CHUNKS = 300  # long enough (a few seconds of chunks) for the kill to land mid-run
+CHUNKS = 100  # long enough (about 2 s of chunks on this CPU) for the kill to land mid-run
 
 
 def test_env_names_and_presets():
