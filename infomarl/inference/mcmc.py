@@ -111,7 +111,7 @@ def _unconstrained_inits(scenario: Scenario, belief: ParticleBelief, key, num_ch
 
 
 def nuts(key: PRNGKey, scenario: Scenario, xy: ArrayLike, y: ArrayLike, num_samples: int = 1000,
-         num_warmup: int = 500, num_chains: int = 1, *, target_accept_prob: float = 0.9,
+         num_warmup: int = 500, num_chains: int = 4, *, target_accept_prob: float = 0.99,
          dense_mass: bool = True, init: ParticleBelief | None = None,
          chain_method: str = "vectorized", progress_bar: bool = False,
          warn: bool = True, **nuts_kwargs) -> NutsResult:
@@ -120,9 +120,19 @@ def nuts(key: PRNGKey, scenario: Scenario, xy: ArrayLike, y: ArrayLike, num_samp
     Defaults chosen for a reference posterior of a plume (whose likelihood has a sharp edge
     where a sensor crosses from upwind to downwind of the source, and plateaus where no plume
     reaches any sensor): a dense mass matrix (the position and rate are strongly correlated),
-    ``target_accept_prob=0.9``, and — strongly recommended — ``init``, a belief (e.g. the
-    particle filter's) whose draws start the chains inside the posterior; from the prior a
-    chain may start on a plateau and never find the mode.
+    ``target_accept_prob=0.99`` (small steps near the edge), four chains (a chain that got
+    stuck shows in the split-R-hat, which one chain cannot reveal), and — strongly
+    recommended — ``init``, a belief (e.g. the particle filter's) whose draws start the
+    chains inside the posterior; from the prior a chain may start on a plateau and never find
+    the mode.
+
+    Measured on a sharp-edged release (60 measurements, one detection 6 m downwind of the
+    source; ``tests/inference/test_grid_reference.py``) against an exact 3-D grid posterior,
+    init from the filter, 1000 draws per chain: the former defaults (one chain,
+    ``target_accept_prob=0.9``) had 0.4-3.7 % divergent transitions over 8 seeds and a
+    ``log_rate`` sd 20-30 % too small; these defaults had 0.05-0.22 % divergent, means within
+    0.06 sd and sds within 5 % in 8 of 9 seeds; the ninth had one stuck chain (4.5 %
+    divergent, R-hat 1.25), which the diagnostics flag. Four chains cost about 3x one.
 
     Args:
         key: PRNG key.
@@ -133,7 +143,8 @@ def nuts(key: PRNGKey, scenario: Scenario, xy: ArrayLike, y: ArrayLike, num_samp
         num_warmup: adaptation steps per chain.
         num_chains: number of chains (``chain_method`` ``"vectorized"`` runs them in one
             program on one device; ``"parallel"`` across devices).
-        target_accept_prob: NUTS step-size adaptation target.
+        target_accept_prob: NUTS step-size adaptation target (0.99; numpyro's own default
+            0.8 is for smooth targets).
         dense_mass: adapt a dense (rather than diagonal) mass matrix.
         init: optional ``ParticleBelief``; each chain starts at one of its draws.
         progress_bar: show numpyro's progress bar.

@@ -3,7 +3,8 @@
 The release: 60 measurements on two sweep legs, one just upwind of the source (all zero
 signal) and one 6 m downwind of it (one detection). The plume is exactly zero upwind of the
 source, so the posterior has a sharp edge in the downwind coordinate — where NUTS from the
-prior diverges (~30 % of transitions) and gets lost on the no-signal plateau.
+prior diverges (~30 % of transitions) and gets lost on the no-signal plateau — and a funnel
+towards it (a source close upwind of the detecting leg needs a narrow plume and a high rate).
 """
 
 import warnings
@@ -56,20 +57,27 @@ def test_nuts_and_filter_match_the_exact_grid_posterior():
     np.testing.assert_array_less(np.abs(z), 0.5)
     np.testing.assert_array_less(np.abs(np.asarray(state.belief.std()) / sd - 1), 0.3)
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", mcmc.NutsDiagnosticsWarning)
-        result = mcmc.nuts(jax.random.key(2), scenario, xy, y, num_samples=1000,
-                           num_warmup=500, num_chains=2, init=state.belief,
-                           target_accept_prob=0.95)
-    d = result.diagnostics
-    assert d.ok == (d.message == "")
-    # Measured 1.6 % divergent with init from the filter (30 % from the prior): the edge
-    # still costs some; hold it under 5 %.
-    assert d.divergent_fraction < 0.05
-    ess = np.array([d.ess[k] for k in ("x", "y", "log_rate")])
-    # Tolerances from NUTS's own ESS: s.e.(mean) = sd / sqrt(ESS), s.e.(sd)/sd ~
-    # 1 / sqrt(2 ESS); 4 s.e. each.
-    z = (np.asarray(result.belief.mean()) - mean) / sd
-    np.testing.assert_array_less(np.abs(z), 4 / np.sqrt(ess))
-    ratio = np.asarray(result.belief.std()) / sd
-    np.testing.assert_array_less(np.abs(ratio - 1), 4 / np.sqrt(2 * ess))
+    # NUTS at its defaults (4 chains, target_accept_prob 0.99, dense mass), started from the
+    # filter's particles. Measured over 12 keys: 0.03-0.25 % divergent in 11 of them (means
+    # within 0.08 sd, sds within 9 %); in one a chain got stuck in the funnel next to the edge
+    # (4.5 % divergent, R-hat 1.25), which its diagnostics flag. So: two keys; every run that
+    # stays under 1 % divergent must match the grid, and at least one of the two must.
+    fractions = []
+    for k in (2, 3):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", mcmc.NutsDiagnosticsWarning)
+            result = mcmc.nuts(jax.random.key(k), scenario, xy, y, init=state.belief)
+        d = result.diagnostics
+        assert d.ok == (d.message == "") and d.num_divergent == round(d.divergent_fraction * 4000)
+        fractions.append(d.divergent_fraction)
+        if d.divergent_fraction >= 0.01:
+            assert not d.ok and "divergent" in d.message
+            continue
+        ess = np.array([d.ess[n] for n in ("x", "y", "log_rate")])
+        # Tolerances from NUTS's own ESS: s.e.(mean) = sd / sqrt(ESS), s.e.(sd)/sd ~
+        # 1 / sqrt(2 ESS); 4 s.e. each (ESS ~350-580 here: about 0.2 sd and 14 %).
+        z = (np.asarray(result.belief.mean()) - mean) / sd
+        np.testing.assert_array_less(np.abs(z), 4 / np.sqrt(ess))
+        ratio = np.asarray(result.belief.std()) / sd
+        np.testing.assert_array_less(np.abs(ratio - 1), 4 / np.sqrt(2 * ess))
+    assert min(fractions) < 0.01, fractions
