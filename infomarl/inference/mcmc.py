@@ -18,12 +18,16 @@ from infomarl.plumes.source import PARAM_NAMES, Scenario
 from infomarl.types import ArrayLike, PRNGKey
 
 __all__ = ["nuts", "NutsResult", "NutsDiagnostics", "NutsDiagnosticsWarning",
-           "MAX_DIVERGENT_FRACTION", "MAX_RHAT"]
+           "MAX_DIVERGENT_FRACTION", "MAX_RHAT", "NUTS_INITS", "FILTER_INIT_PARTICLES"]
 
 #: A run with more divergent transitions than this fraction is flagged (and warned about).
 MAX_DIVERGENT_FRACTION = 0.01
 #: A run with a split-R-hat above this (any parameter) is flagged (and warned about).
 MAX_RHAT = 1.01
+#: Named ways :func:`nuts` starts its chains (``init=``), besides a ``ParticleBelief``.
+NUTS_INITS = ("filter", "prior")
+#: Particles of the filter run that ``init="filter"`` starts the chains from.
+FILTER_INIT_PARTICLES = 4000
 
 
 class NutsDiagnosticsWarning(RuntimeWarning):
@@ -112,7 +116,7 @@ def _unconstrained_inits(scenario: Scenario, belief: ParticleBelief, key, num_ch
 
 def nuts(key: PRNGKey, scenario: Scenario, xy: ArrayLike, y: ArrayLike, num_samples: int = 1000,
          num_warmup: int = 500, num_chains: int = 4, *, target_accept_prob: float = 0.99,
-         dense_mass: bool = True, init: ParticleBelief | None = None,
+         dense_mass: bool = True, init: ParticleBelief | str = "filter",
          chain_method: str = "vectorized", progress_bar: bool = False,
          warn: bool = True, **nuts_kwargs) -> NutsResult:
     """Sample the posterior of the source given measurements with numpyro's NUTS.
@@ -121,10 +125,12 @@ def nuts(key: PRNGKey, scenario: Scenario, xy: ArrayLike, y: ArrayLike, num_samp
     where a sensor crosses from upwind to downwind of the source, and plateaus where no plume
     reaches any sensor): a dense mass matrix (the position and rate are strongly correlated),
     ``target_accept_prob=0.99`` (small steps near the edge), four chains (a chain that got
-    stuck shows in the split-R-hat, which one chain cannot reveal), and — strongly
-    recommended — ``init``, a belief (e.g. the particle filter's) whose draws start the
-    chains inside the posterior; from the prior a chain may start on a plateau and never find
-    the mode.
+    stuck shows in the split-R-hat, which one chain cannot reveal), and chains started inside
+    the posterior: at draws of a particle filter run on the same data (``init="filter"``,
+    :data:`FILTER_INIT_PARTICLES` particles; or pass a belief you already have). From the
+    prior (``init="prior"``, numpyro's uniform initialization) a chain may start on a plateau
+    and never find the mode: on the release below 8-23 % of transitions diverged, R-hat
+    1.16-1.81, the means 7-20 sd off.
 
     Measured on a sharp-edged release (60 measurements, one detection 6 m downwind of the
     source; ``tests/inference/test_grid_reference.py``) against an exact 3-D grid posterior,
@@ -146,7 +152,11 @@ def nuts(key: PRNGKey, scenario: Scenario, xy: ArrayLike, y: ArrayLike, num_samp
         target_accept_prob: NUTS step-size adaptation target (0.99; numpyro's own default
             0.8 is for smooth targets).
         dense_mass: adapt a dense (rather than diagonal) mass matrix.
-        init: optional ``ParticleBelief``; each chain starts at one of its draws.
+        init: where the chains start: ``"filter"`` (default; a :func:`particle_filter.run
+            <infomarl.inference.particle_filter.run>` of :data:`FILTER_INIT_PARTICLES`
+            particles over ``xy, y``, one compilation more), ``"prior"`` (numpyro's uniform
+            initialization in the unconstrained space) or a ``ParticleBelief``; each chain
+            starts at one of the belief's draws.
         progress_bar: show numpyro's progress bar.
         warn: warn (``NutsDiagnosticsWarning``) when the diagnostics fail.
         **nuts_kwargs: passed to ``numpyro.infer.NUTS``.
@@ -169,8 +179,13 @@ def nuts(key: PRNGKey, scenario: Scenario, xy: ArrayLike, y: ArrayLike, num_samp
     num_chains = check_positive_int("num_chains", num_chains)
     if not 0.0 < float(target_accept_prob) < 1.0:
         raise ValueError(f"`target_accept_prob` must be in (0, 1), got {target_accept_prob!r}")
-    if init is not None and not isinstance(init, ParticleBelief):
-        raise TypeError(f"`init` must be a ParticleBelief, got {type(init).__name__}")
+    if isinstance(init, str):
+        if init not in NUTS_INITS:
+            raise ValueError(f"`init` must be a ParticleBelief or one of {NUTS_INITS}, got "
+                             f"{init!r}")
+    elif not isinstance(init, ParticleBelief):
+        raise TypeError(f"`init` must be a ParticleBelief or one of {NUTS_INITS}, got "
+                        f"{type(init).__name__}")
     kernel = NUTS(scenario.numpyro_model, target_accept_prob=target_accept_prob,
                   dense_mass=dense_mass, **nuts_kwargs)
     mcmc = MCMC(kernel, num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
@@ -179,8 +194,16 @@ def nuts(key: PRNGKey, scenario: Scenario, xy: ArrayLike, y: ArrayLike, num_samp
         key = jax.random.wrap_key_data(jnp.asarray(key, jnp.uint32))
     key_init, key_run = jax.random.split(key)
     key_run = jax.random.key_data(key_run)  # numpyro still expects raw uint32 keys
-    init_params = None if init is None else _unconstrained_inits(scenario, init, key_init,
-                                                                 num_chains)
+    if isinstance(init, str) and init == "filter":
+        from infomarl.inference import particle_filter
+
+        key_init, key_filter_init, key_filter_run = jax.random.split(key_init, 3)
+        state = particle_filter.init(key_filter_init, scenario, FILTER_INIT_PARTICLES,
+                                     capacity=int(y.shape[0]))
+        state, _ = particle_filter.run(key_filter_run, state, scenario, xy, y)
+        init = state.belief
+    init_params = None if isinstance(init, str) else _unconstrained_inits(
+        scenario, init, key_init, num_chains)
     mcmc.run(key_run, xy, y, init_params=init_params, extra_fields=("diverging",))
     samples = mcmc.get_samples()
     grouped = mcmc.get_samples(group_by_chain=True)

@@ -12,7 +12,7 @@ from infomarl.inference.mcmc import nuts
 from infomarl.plumes import GaussianPlume, GaussianSensor, Scenario, SourcePrior
 sc = Scenario(GaussianPlume(), GaussianSensor(sigma=1.0), SourcePrior(((0.0, 10.0), (0.0, 10.0))))
 belief, data = nuts(jax.random.key(0), sc, jnp.ones((3, 2)), jnp.ones(3), num_samples=20,
-                    num_warmup=20, num_chains=1, warn=False)
+                    num_warmup=20, num_chains=1, init="prior", warn=False)
 assert belief.num_particles == 20
 print("ok")
 """

@@ -57,19 +57,21 @@ def test_nuts_and_filter_match_the_exact_grid_posterior():
     np.testing.assert_array_less(np.abs(z), 0.5)
     np.testing.assert_array_less(np.abs(np.asarray(state.belief.std()) / sd - 1), 0.3)
 
-    # NUTS at its defaults (4 chains, target_accept_prob 0.99, dense mass), started from the
-    # filter's particles. Measured over 12 keys: 0.03-0.25 % divergent in 11 of them (means
-    # within 0.08 sd, sds within 9 %); in one a chain got stuck in the funnel next to the edge
-    # (4.5 % divergent, R-hat 1.25), which its diagnostics flag. So: two keys; every run that
-    # stays under 1 % divergent must match the grid, and at least one of the two must.
+    # NUTS at its defaults (4 chains, target_accept_prob 0.99, dense mass, chains started at
+    # draws of its own filter run). Measured over 12 keys (chains started from the 16 000-
+    # particle filter above): 0.03-0.25 % divergent in 11 of them (means within 0.08 sd, sds
+    # within 9 %); in one a chain got stuck in the funnel next to the edge (4.5 % divergent,
+    # R-hat 1.25), which its diagnostics flag. So: two keys; every run that stays under 1 %
+    # divergent must match the grid, and at least one of the two must.
     fractions = []
     for k in (2, 3):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", mcmc.NutsDiagnosticsWarning)
-            result = mcmc.nuts(jax.random.key(k), scenario, xy, y, init=state.belief)
+            result = mcmc.nuts(jax.random.key(k), scenario, xy, y)
         d = result.diagnostics
         assert d.ok == (d.message == "") and d.num_divergent == round(d.divergent_fraction * 4000)
         fractions.append(d.divergent_fraction)
+        print(f"key {k}: {100 * d.divergent_fraction:.2f} % divergent, R-hat {d.rhat}")
         if d.divergent_fraction >= 0.01:
             assert not d.ok and "divergent" in d.message
             continue

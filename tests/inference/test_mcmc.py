@@ -47,7 +47,8 @@ def test_failing_diagnostics_are_stated_and_warned():
     xy = jnp.asarray(lawnmower(300)[60:120], jnp.float32)
     y = scenario.simulate(jax.random.key(11), SourceParams(30.0, 55.0, 0.5), xy)
     with pytest.warns(mcmc.NutsDiagnosticsWarning, match="divergent"):
-        result = nuts(jax.random.key(2), scenario, xy, y, num_samples=100, num_warmup=100)
+        result = nuts(jax.random.key(2), scenario, xy, y, num_samples=100, num_warmup=100,
+                      init="prior")
     assert not result.diagnostics.ok and "divergent" in result.diagnostics.message
 
 
@@ -106,3 +107,7 @@ def test_nuts_bad_input():
         nuts(jax.random.key(0), scenario, xy, jnp.ones(3), num_samples=0)
     with pytest.raises(TypeError, match="scenario"):
         nuts(jax.random.key(0), None, xy, jnp.ones(3))
+    with pytest.raises(ValueError, match="init"):
+        nuts(jax.random.key(0), scenario, xy, jnp.ones(3), init="median")
+    with pytest.raises(TypeError, match="init"):
+        nuts(jax.random.key(0), scenario, xy, jnp.ones(3), init=jnp.zeros(3))
