@@ -115,7 +115,9 @@ def _matrix(name: str) -> dict:
     return out
 
 
-def _train_timed(cfg, env, seeds: int):
+def _train_timed(cfg, env, seeds: int, desc: str | None = None):
+    from tqdm.auto import tqdm
+
     trainer = vm3ac.make_trainer(cfg, env)
     init = jax.jit(jax.vmap(trainer.init))
     chunk = jax.jit(jax.vmap(trainer.chunk))
@@ -126,7 +128,8 @@ def _train_timed(cfg, env, seeds: int):
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
     rows, times = [jax.device_get(m)], []
-    for _ in range(trainer.num_chunks - 1):
+    for _ in tqdm(range(trainer.num_chunks - 1), desc=desc, unit="chunk", disable=desc is None,
+                  mininterval=10):
         t1 = time.perf_counter()
         state, m = chunk(state)
         rows.append(jax.device_get(m))
@@ -158,23 +161,35 @@ def _evaluate(state, env, seeds, episodes, modes=("zero", "best")):
     return out
 
 
-def _mpe() -> dict:
+MPE_RUNS = {"masac": ALGOS["masac"], "vm3ac_marginal": ALGOS["vm3ac_marginal"],
+            "vm3ac_marginal_bilinear": ("vm3ac", {"mi_bound": "marginal",
+                                                "latent_input": "bilinear"}),
+            "vm3ac_paper_bilinear": ("vm3ac", {"mi_bound": "paper", "latent_input": "bilinear"})}
+MPE_DEFAULT_RUNS = ("masac", "vm3ac_marginal", "vm3ac_marginal_bilinear")
+
+
+def _mpe(run_names=MPE_DEFAULT_RUNS) -> dict:
     import jaxmarl
 
     env = jaxmarl.make(MPE, action_type="Continuous")
     out = {"env": MPE, "env_steps_per_seed": MPE_STEPS, "seeds": MPE_SEEDS}
-    runs = {"masac": ALGOS["masac"], "vm3ac_marginal": ALGOS["vm3ac_marginal"],
-            "vm3ac_marginal_bilinear": ("vm3ac", {"mi_bound": "marginal",
-                                                "latent_input": "bilinear"})}
+    runs = {name: MPE_RUNS[name] for name in run_names}
     for name, (algorithm, extra) in runs.items():
         cfg = vm3ac.preset("mpe", algorithm, total_steps=MPE_STEPS, buffer_size=MPE_STEPS,
                            learning_starts=5_000, **extra)
-        state, rows, timing = _train_timed(cfg, env, MPE_SEEDS)
+        state, rows, timing = _train_timed(cfg, env, MPE_SEEDS, desc=f"MPE {name}")
         out[name] = {**timing, **_evaluate(state, env, MPE_SEEDS, 50),
-                     "last_chunk_train_return": [float(x) for x in rows[-1]["mean_return"]]}
-    for name in ("vm3ac_marginal", "vm3ac_marginal_bilinear"):
-        out[f"{name}_over_masac_time_per_update"] = (
-            out[name]["ms_per_update_per_seed"] / out["masac"]["ms_per_update_per_seed"])
+                     "last_chunk_train_return": [float(x) for x in rows[-1]["mean_return"]],
+                     # the training curve: mean return of the episodes ending in each chunk
+                     "curve_env_steps": [float(np.asarray(r["env_steps"]).ravel()[0])
+                                         for r in rows[::max(1, len(rows) // 50)]],
+                     "curve_mean_return": [[float(x) for x in np.asarray(r["mean_return"])]
+                                           for r in rows[::max(1, len(rows) // 50)]]}
+        print(name, {k: out[name][k] for k in ("zero", "best") if k in out[name]}, flush=True)
+    for name in runs:
+        if name != "masac" and "masac" in out:
+            out[f"{name}_over_masac_time_per_update"] = (
+                out[name]["ms_per_update_per_seed"] / out["masac"]["ms_per_update_per_seed"])
     return out
 
 
@@ -243,21 +258,24 @@ def _smax(maps=("3m", "2s3z")) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    global MPE_STEPS, SMAX_STEPS
+    global MPE_STEPS, MPE_SEEDS, SMAX_STEPS
     parser = argparse.ArgumentParser(prog="python -m benchmarks.vm3ac")
     parser.add_argument("--parts", default="matrix,mpe,smax,throughput")
     parser.add_argument("--mpe-steps", type=int, default=MPE_STEPS)
+    parser.add_argument("--mpe-seeds", type=int, default=MPE_SEEDS)
+    parser.add_argument("--mpe-runs", default=",".join(MPE_DEFAULT_RUNS),
+                        help=f"comma-separated, of {', '.join(MPE_RUNS)}")
     parser.add_argument("--smax-steps", type=int, default=SMAX_STEPS)
     parser.add_argument("--smax-maps", default="3m,2s3z")
     args = parser.parse_args(argv or [])
-    MPE_STEPS, SMAX_STEPS = args.mpe_steps, args.smax_steps
+    MPE_STEPS, MPE_SEEDS, SMAX_STEPS = args.mpe_steps, args.mpe_seeds, args.smax_steps
     parts = args.parts.split(",")
     figures = {"device": jax.devices()[0].device_kind, "seeds_matrix": SEEDS}
     start = time.perf_counter()
     if "matrix" in parts:
         figures["matrix"] = {name: _matrix(name) for name in ALGOS}
     if "mpe" in parts:
-        figures["mpe"] = _mpe()
+        figures["mpe"] = _mpe(tuple(args.mpe_runs.split(",")))
     if "smax" in parts:
         figures["smax"] = _smax(tuple(args.smax_maps.split(",")))
     if "throughput" in parts:
