@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import inspect
+
 import equinox as eqx
 import gymnasium
 import jax
@@ -18,8 +20,8 @@ __all__ = ["to_pettingzoo", "JaxParallelEnv", "from_pettingzoo", "PettingZooEnv"
 # fields part of the cache key), so every wrapper of an equal env shares the compilation
 # instead of each wrapper jitting a fresh closure.
 @eqx.filter_jit
-def _reset(env, key):
-    return env.reset(key)
+def _reset(env, key, source=None):
+    return env.reset(key) if source is None else env.reset(key, source)
 
 
 @eqx.filter_jit
@@ -43,6 +45,9 @@ class JaxParallelEnv(ParallelEnv):
     infos come back as numpy. Episodes end by truncation at the env's ``max_steps``
     (``agents`` becomes empty). ``reset(seed)``
     seeds a PRNG key; every later key is split from it, so a seed fixes the whole episode.
+    ``reset(seed, options={"source": SourceParams(...)})`` fixes the release as well (for envs
+    whose ``reset`` takes a ``source``, e.g. ``PlumeSearch``): the evaluator's choice, which
+    the agents only ever see through their measurements. Other ``options`` keys are ignored.
     """
 
     metadata = {"render_modes": [], "name": "infomarl_v0", "is_parallelizable": True}
@@ -68,10 +73,14 @@ class JaxParallelEnv(ParallelEnv):
         return self._action_spaces[agent]
 
     def reset(self, seed=None, options=None):
+        # Other keys are ignored, as the PettingZoo API (and its test suite) expects.
+        source = (options or {}).get("source")
+        if source is not None and "source" not in inspect.signature(self.env.reset).parameters:
+            raise ValueError(f"{type(self.env).__name__}.reset takes no `source`")
         if seed is None:
             seed = int(np.random.SeedSequence().generate_state(1)[0])
         self._key, key = jax.random.split(jax.random.key(int(seed)))
-        obs, self._state = _reset(self.env, key)
+        obs, self._state = _reset(self.env, key, source)
         self.agents = list(self.possible_agents)
         return ({a: np.asarray(obs[a]) for a in self.agents},
                 {a: {} for a in self.agents})

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
 
-from infomarl.envs import MOVES, PlumeSearch
+from infomarl.envs import MOVES, MatrixGame, PlumeSearch
 from infomarl.envs.pettingzoo import to_pettingzoo
 from infomarl.plumes import SourceParams
 from infomarl.plumes.scenarios import default_scenario, get_scenario
@@ -164,6 +164,19 @@ def test_pettingzoo_api_and_multi_step_determinism():
     pz.reset(seed=0)
     with pytest.raises(ValueError, match="outside"):
         pz.step({a: 42 for a in pz.agents})
+
+
+def test_pettingzoo_reset_can_fix_the_release():
+    env = small_env(max_steps=8)
+    pz = to_pettingzoo(env)
+    source = SourceParams(30.0, 50.0, 0.5)
+    obs, _ = pz.reset(seed=1, options={"source": source})
+    np.testing.assert_allclose(np.asarray(pz.state().source.stack()), [30.0, 50.0, 0.5])
+    # The same seed without the option draws the release from the prior.
+    pz.reset(seed=1)
+    assert not np.allclose(np.asarray(pz.state().source.stack()), [30.0, 50.0, 0.5])
+    with pytest.raises(ValueError, match="source"):
+        to_pettingzoo(MatrixGame("climbing")).reset(seed=0, options={"source": source})
 
 
 def test_views_carry_nothing_derived_from_the_source():
