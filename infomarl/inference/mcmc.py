@@ -129,16 +129,21 @@ def nuts(key: PRNGKey, scenario: Scenario, xy: ArrayLike, y: ArrayLike, num_samp
     the posterior: at draws of a particle filter run on the same data (``init="filter"``,
     :data:`FILTER_INIT_PARTICLES` particles; or pass a belief you already have). From the
     prior (``init="prior"``, numpyro's uniform initialization) a chain may start on a plateau
-    and never find the mode: on the release below 8-23 % of transitions diverged, R-hat
-    1.16-1.81, the means 7-20 sd off.
+    and never find the mode.
 
     Measured on a sharp-edged release (60 measurements, one detection 6 m downwind of the
     source; ``tests/inference/test_grid_reference.py``) against an exact 3-D grid posterior,
-    init from the filter, 1000 draws per chain: the former defaults (one chain,
-    ``target_accept_prob=0.9``) had 0.4-3.7 % divergent transitions over 8 seeds and a
-    ``log_rate`` sd 20-30 % too small; these defaults had 0.05-0.22 % divergent, means within
-    0.06 sd and sds within 5 % in 8 of 9 seeds; the ninth had one stuck chain (4.5 %
-    divergent, R-hat 1.25), which the diagnostics flag. Four chains cost about 3x one.
+    1000 draws per chain:
+
+    * the former defaults (one chain, ``target_accept_prob=0.9``), chains started from a
+      16 000-particle filter: 0.4-3.7 % divergent transitions over 8 keys, ``log_rate`` sd
+      20-30 % too small;
+    * these chain settings, same start: 0.03-0.25 % divergent in 11 of 12 keys, means within
+      0.08 sd and sds within 9 %; in the twelfth a chain got stuck in the funnel next to the
+      edge (4.5 % divergent, R-hat 1.25), which the diagnostics flag. Four chains cost about
+      3x one;
+    * the full defaults (``init="filter"``): 0.50 % and 0.30 % divergent on two keys;
+    * ``init="prior"``: 8-23 % divergent, R-hat 1.16-1.81, means 7-20 sd off (3 keys).
 
     Args:
         key: PRNG key.
