@@ -138,8 +138,8 @@ def nuts(key: PRNGKey, scenario: Scenario, xy: ArrayLike, y: ArrayLike, num_samp
     * the former defaults (one chain, ``target_accept_prob=0.9``), chains started from a
       16 000-particle filter: 0.4-3.7 % divergent transitions over 8 keys, ``log_rate`` sd
       20-30 % too small;
-    * these chain settings, same start: 0.03-0.25 % divergent in 11 of 12 keys, means within
-      0.08 sd and sds within 9 %; in the twelfth a chain got stuck in the funnel next to the
+    * these chain settings, same start: 0.03-0.25 % divergent in 13 of 14 keys, means within
+      0.08 sd and sds within 9 %; in the fourteenth a chain got stuck in the funnel next to the
       edge (4.5 % divergent, R-hat 1.25), which the diagnostics flag. Four chains cost about
       3x one;
     * the full defaults (``init="filter"``): 0.50 % and 0.30 % divergent on two keys;

@@ -58,8 +58,8 @@ def test_nuts_and_filter_match_the_exact_grid_posterior():
     np.testing.assert_array_less(np.abs(np.asarray(state.belief.std()) / sd - 1), 0.3)
 
     # NUTS at its defaults (4 chains, target_accept_prob 0.99, dense mass, chains started at
-    # draws of its own filter run). Measured over 12 keys (chains started from the 16 000-
-    # particle filter above): 0.03-0.25 % divergent in 11 of them (means within 0.08 sd, sds
+    # draws of its own filter run). Measured over 14 keys (chains started from the 16 000-
+    # particle filter above): 0.03-0.25 % divergent in 13 of them (means within 0.08 sd, sds
     # within 9 %); in one a chain got stuck in the funnel next to the edge (4.5 % divergent,
     # R-hat 1.25), which its diagnostics flag. So: two keys; every run that stays under 1 %
     # divergent must match the grid, and at least one of the two must.
