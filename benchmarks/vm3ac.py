@@ -193,6 +193,34 @@ def _mpe(run_names=MPE_DEFAULT_RUNS) -> dict:
     return out
 
 
+MPE_LABELS = {"masac": "MASAC", "vm3ac_marginal": "VM3-AC (marginal bound)",
+              "vm3ac_marginal_bilinear": "VM3-AC (marginal bound, bilinear actor)",
+              "vm3ac_paper_bilinear": "VM3-AC (paper bound, bilinear actor)"}
+
+
+def plot_mpe(mpe: dict, path) -> None:
+    """Training curves of the MPE part (thin: seeds, thick: their mean), with the evaluation
+    return at ``z = 0`` and its 95 % interval in the legend, against random and the oracle."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4), layout="constrained")
+    runs = [(k, v) for k, v in mpe.items() if isinstance(v, dict) and "curve_env_steps" in v]
+    for i, (name, r) in enumerate(runs):
+        x, y = np.asarray(r["curve_env_steps"]), np.asarray(r["curve_mean_return"])
+        ax.plot(x, y, color=f"C{i}", alpha=0.35, lw=1)
+        lo, hi = r["zero"]["ci95"]
+        ax.plot(x, y.mean(1), color=f"C{i}", lw=2, label=f"{MPE_LABELS.get(name, name)}: "
+                f"eval {r['zero']['mean_return']:.1f} [{lo:.1f}, {hi:.1f}]")
+    ax.axhline(-26, color="k", ls="--", lw=1, label="random actions (about -26)")
+    ax.axhline(-6.4, color="k", ls=":", lw=1, label="assignment oracle (about -6.4)")
+    ax.set(xlabel="env steps per seed", ylabel="mean return per agent (training episodes)",
+           title=f"MPE simple_spread, {mpe['seeds']} seeds, {mpe['env_steps_per_seed']:,} "
+                 f"env steps")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def _chunk_throughput(cfg, env, seeds: int) -> dict:
     """Median chunk time after compilation (and two chunks with learning on)."""
     trainer = vm3ac.make_trainer(cfg, env)
@@ -276,6 +304,12 @@ def main(argv: list[str] | None = None) -> None:
         figures["matrix"] = {name: _matrix(name) for name in ALGOS}
     if "mpe" in parts:
         figures["mpe"] = _mpe(tuple(args.mpe_runs.split(",")))
+        from pathlib import Path
+
+        out = Path("benchmarks/out")
+        out.mkdir(parents=True, exist_ok=True)
+        plot_mpe(figures["mpe"], out / "vm3ac_mpe.png")
+        figures["mpe"]["figure"] = str(out / "vm3ac_mpe.png")
     if "smax" in parts:
         figures["smax"] = _smax(tuple(args.smax_maps.split(",")))
     if "throughput" in parts:
