@@ -7,9 +7,11 @@
   of the sampled behaviour (latent and actions drawn), the critic's largest error against the
   payoff table, and the actual MI between the two agents' actions. One compilation per
   algorithm: the four games and the seeds are vmapped together (the payoff table is an input).
-- **MPE** ``simple_spread`` (JaxMARL, 3 agents, continuous): the MPE preset for a short budget
-  of ``MPE_STEPS`` env steps per seed (the issue's 10^6 do not fit this CPU), 2 seeds vmapped:
-  final mean per-agent return of 50 evaluation episodes per seed (``z = 0`` and ``z*``), and
+- **MPE** ``simple_spread`` (JaxMARL, 3 agents, continuous): the MPE preset for ``MPE_STEPS``
+  env steps per seed (default a short 40 000; ``--mpe-steps 1000000 --mpe-seeds 3`` is the
+  issue's budget: 18 min for MASAC and 37 min for VM3-AC with the bilinear actor on a 2-core
+  CPU), ``MPE_SEEDS`` seeds vmapped: final mean per-agent return of 50 evaluation episodes per
+  seed (``z = 0`` and ``z*``), the training curves (``benchmarks/out/vm3ac_mpe.png``), and
   throughput after compilation (env steps/s with updates, time per update, VM3-AC / MASAC).
   VM3-AC runs with both actor architectures (``latent_input="concat"``, the default, and
   ``"bilinear"``: a latent-free observation trunk shared by the mixture's latents).
