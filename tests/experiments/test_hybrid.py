@@ -1,6 +1,7 @@
 """`infomarl train hybrid` / `evaluate hybrid`: a tiny run end to end, learning, bad input."""
 
 import json
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -84,16 +85,21 @@ def test_train_then_evaluate_hybrid_on_the_command_line(tmp_path, capfd):
         assert cost["learned (masac)"] < cost["random"], (scenario, cost)
     assert (ev / "hybrid_eval.png").read_bytes()[:4] == b"\x89PNG"
     assert "| heuristic alone |" in capfd.readouterr().out
-    # A checkpoint of another env is refused with a clear message.
-    other = tmp_path / "matrix"
-    assert main(["train", "masac", "--env", "matrix:climbing", "--steps", "8", "--seeds", "1",
-                 "--learner-kwargs", json.dumps({"num_envs": 1, "batch_size": 4,
-                                                 "learning_starts": 4, "hidden": [4]}),
-                 "--out", str(other), "--no-progress"]) == 0
-    with pytest.raises(SystemExit) as exc:
-        main(["evaluate", "hybrid", str(other), "--out", str(tmp_path / "x")])
-    assert exc.value.code == 2
-    assert "hybrid" in capfd.readouterr().err
+    # A checkpoint of another env is refused with a clear message: the same run relabelled as
+    # a matrix-game run (the header names the env; its SHA-256 covers the leaves only), then
+    # the run without its task file.
+    other = tmp_path / "other"
+    shutil.copytree(out, other)
+    header = json.loads((other / "policy.json").read_text())
+    (other / "policy.json").write_text(json.dumps(header | {"env": "matrix:climbing"}))
+    bare = tmp_path / "bare"
+    shutil.copytree(out, bare)
+    (bare / "hybrid_task.json").unlink()
+    for run in (other, bare):
+        with pytest.raises(SystemExit) as exc:
+            main(["evaluate", "hybrid", str(run), "--out", str(tmp_path / "x")])
+        assert exc.value.code == 2
+        assert "was not trained on the hybrid env" in capfd.readouterr().err
 
 
 def test_evaluation_rejects_unknown_policies():
