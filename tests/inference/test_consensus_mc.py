@@ -47,7 +47,7 @@ def gaussian_case():
     y = jnp.where(mask, y, jnp.nan)
     ref, idata = nuts(jax.random.key(4), scenario, np.asarray(xy)[np.asarray(mask)],
                       np.asarray(y)[np.asarray(mask)], num_samples=2000, num_warmup=500,
-                      num_chains=1)
+                      num_chains=1, init="prior")  # a unimodal Gaussian posterior
     ref_ess = min(diagnostics.ess(idata).values())
     # Dense mass matrix: each agent's (x, y) posterior is strongly correlated (positive design).
     result = consensus_monte_carlo(jax.random.key(5), scenario, xy, y, mask, num_samples=2000,
