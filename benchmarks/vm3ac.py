@@ -34,6 +34,7 @@ import argparse
 import math
 import sys
 import time
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -180,14 +181,16 @@ def _mpe(run_names=MPE_DEFAULT_RUNS) -> dict:
         cfg = vm3ac.preset("mpe", algorithm, total_steps=MPE_STEPS, buffer_size=MPE_STEPS,
                            learning_starts=5_000, **extra)
         state, rows, timing = _train_timed(cfg, env, MPE_SEEDS, desc=f"MPE {name}")
+        curve = rows[::max(1, len(rows) // 50)]  # about 50 points of the training curve
         out[name] = {**timing, **_evaluate(state, env, MPE_SEEDS, 50),
                      "last_chunk_train_return": [float(x) for x in rows[-1]["mean_return"]],
-                     # the training curve: mean return of the episodes ending in each chunk
+                     # mean return of the episodes ending in each chunk, per seed
                      "curve_env_steps": [float(np.asarray(r["env_steps"]).ravel()[0])
-                                         for r in rows[::max(1, len(rows) // 50)]],
+                                         for r in curve],
                      "curve_mean_return": [[float(x) for x in np.asarray(r["mean_return"])]
-                                           for r in rows[::max(1, len(rows) // 50)]]}
-        print(name, {k: out[name][k] for k in ("zero", "best") if k in out[name]}, flush=True)
+                                           for r in curve]}
+        # Progress on stderr: stdout is the one JSON line.
+        print(name, {k: out[name][k] for k in ("zero", "best")}, file=sys.stderr, flush=True)
     for name in runs:
         if name != "masac" and "masac" in out:
             out[f"{name}_over_masac_time_per_update"] = (
@@ -298,6 +301,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--smax-steps", type=int, default=SMAX_STEPS)
     parser.add_argument("--smax-maps", default="3m,2s3z")
     args = parser.parse_args(argv or [])
+    unknown = set(args.mpe_runs.split(",")) - set(MPE_RUNS)
+    if unknown:
+        parser.error(f"--mpe-runs: unknown {sorted(unknown)}; choose from {list(MPE_RUNS)}")
     MPE_STEPS, MPE_SEEDS, SMAX_STEPS = args.mpe_steps, args.mpe_seeds, args.smax_steps
     parts = args.parts.split(",")
     figures = {"device": jax.devices()[0].device_kind, "seeds_matrix": SEEDS}
@@ -306,8 +312,6 @@ def main(argv: list[str] | None = None) -> None:
         figures["matrix"] = {name: _matrix(name) for name in ALGOS}
     if "mpe" in parts:
         figures["mpe"] = _mpe(tuple(args.mpe_runs.split(",")))
-        from pathlib import Path
-
         out = Path("benchmarks/out")
         out.mkdir(parents=True, exist_ok=True)
         plot_mpe(figures["mpe"], out / "vm3ac_mpe.png")
