@@ -18,6 +18,17 @@ def key():
     return jax.random.key(0)
 
 
+@pytest.fixture
+def x64():
+    """Run the test in float64 (``jax.enable_x64``): for checks that two differently compiled
+    programs compute the same thing. In float32 their rounding differs by a few ulp (XLA fuses
+    and vectorizes each program its own way, and differently on different CPUs), which can
+    flip a Metropolis accept or a resampling index and send a particle down another path; in
+    float64 the same programs agree to ~1e-14 (measured: bit for bit on the filter tests)."""
+    with jax.enable_x64(True):
+        yield
+
+
 # -- a skip for a missing module is a failure ---------------------------------------------------
 # Every optional dependency a test needs is installed by the `dev` extra, so a test skipped
 # because a module could not be imported (``pytest.importorskip``) means an upstream rename or

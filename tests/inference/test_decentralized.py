@@ -115,7 +115,9 @@ def test_schemes_reject_bad_input():
 
 # -- measurement sharing ----------------------------------------------------------------------
 @pytest.mark.slow
-def test_sharing_on_complete_graph_is_the_centralized_filter():
+def test_sharing_on_complete_graph_is_the_centralized_filter(x64):
+    # In float64 (the `x64` fixture): the scheme and the reference are different programs,
+    # and in float32 their rounding can flip a move and send particles down other paths.
     sc = plume_scenario()
     a, n, steps = 4, 256, 6
     scheme = dc.measurement_sharing(sc)
@@ -139,18 +141,17 @@ def test_sharing_on_complete_graph_is_the_centralized_filter():
     for got, want in zip(team.filters.log, ref.log, strict=True):
         np.testing.assert_array_equal(got, want)
     np.testing.assert_array_equal(team.filters.num_updates, ref.num_updates)
-    # ... and the filter arithmetic equal to float rounding: XLA fuses the two jitted
-    # programs differently (contractions, reduction order), a few ulp per step; 1e-5
-    # relative on log-weights and positions after 6 steps is ~100 ulp of float32.
+    # ... and the filter arithmetic equal to float64 rounding: XLA fuses the two jitted
+    # programs differently (contractions, reduction order); 1e-10 relative is ~10^6 ulp.
+    assert team.filters.belief.log_weights.dtype == jnp.float64
     for got, want in zip(jax.tree.leaves(team.filters.belief), jax.tree.leaves(ref.belief),
                          strict=True):
-        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
-    # Unbatched filters agree up to float reassociation (XLA vectorizes a batch of 4 and a
-    # batch of 1 differently): log-evidence to 1e-3 relative, the estimate to 0.5 m.
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10)
+    # Unbatched filters too (XLA vectorizes a batch of 4 and a batch of 1 differently).
     for i, s in enumerate(solo):
-        np.testing.assert_allclose(team.filters.log_evidence[i], s.log_evidence, rtol=1e-3)
-        mean = np.asarray(jax.vmap(ParticleBelief.mean)(team.filters.belief))[i]
-        assert np.linalg.norm(mean[:2] - np.asarray(s.belief.mean())[:2]) < 0.5
+        np.testing.assert_allclose(team.filters.log_evidence[i], s.log_evidence, rtol=1e-10)
+        np.testing.assert_allclose(take(team.filters.belief, i).array(), s.belief.array(),
+                                   rtol=1e-10, atol=1e-10)
 
 
 @pytest.mark.slow
@@ -388,7 +389,8 @@ SHARDED_SCRIPT = textwrap.dedent("""
             if a.dtype == bool or np.issubdtype(a.dtype, np.integer):
                 np.testing.assert_array_equal(a, b)
             else:
-                np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-3, err_msg=name)
+                np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10, err_msg=name)
+    assert team.filters.belief.log_weights.dtype == np.float64
     print("OK")
 """)
 
@@ -398,11 +400,12 @@ def test_sharded_team_step_equals_single_device():
     """Four forced host devices: the sharded steps give the single-device result.
 
     The gossip is bit-identical. Filter states agree to float reassociation only (each device
-    runs its shard of agents as a smaller batch, which XLA vectorizes differently): rtol
-    1e-4 / atol 1e-3 on log-weights of order 10-100 after two steps.
+    runs its shard of agents as a smaller batch, which XLA vectorizes differently), so the
+    script runs in float64 (``JAX_ENABLE_X64``), where that cannot flip a move or a
+    resampling index as float32 rounding can: 1e-10 relative.
     """
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
-               JAX_PLATFORMS="cpu")
+               JAX_PLATFORMS="cpu", JAX_ENABLE_X64="1")
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     out = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], env=env, cwd=root,
                          capture_output=True, text=True, timeout=600)

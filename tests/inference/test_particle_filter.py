@@ -154,9 +154,11 @@ def test_static_parameters_do_not_degenerate_and_evidence_matches_grid():
 
 
 @pytest.mark.slow
-def test_same_key_is_bit_identical_and_jit_matches_eager():
+def test_same_key_is_bit_identical_and_jit_matches_eager(x64):
     # Informative measurements (sigma = 0.1 on a linear signal) so every step resamples and
     # moves: the comparison covers tempering, resampling and MCMC, not just reweighting.
+    # In float64 (the `x64` fixture) so that rounding cannot flip a decision between the
+    # eager and the compiled program.
     scenario = linear_scenario(sigma=0.1)
     xy = jnp.array([[1.0, 0.0], [2.0, 10.0], [1.5, 20.0]])
     y = jnp.array([1.2, 2.7, 1.9])
@@ -174,11 +176,12 @@ def test_same_key_is_bit_identical_and_jit_matches_eager():
     assert bool(infos[0].resampled) and int(infos[0].num_stages) > 1
     for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+    assert a.belief.log_weights.dtype == jnp.float64
     eager, _ = go(kernel)
-    # Eager and compiled XLA may fuse float32 arithmetic differently; identical keys then
-    # give the same accept/reject decisions and values equal to float32 rounding.
-    np.testing.assert_allclose(eager.belief.array(), a.belief.array(), rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(eager.log_evidence, a.log_evidence, rtol=1e-5)
+    # Eager and compiled XLA fuse the arithmetic differently: equal to float64 rounding
+    # (1e-10 relative is ~10^6 ulp, far above reassociation, far below any changed decision).
+    np.testing.assert_allclose(eager.belief.array(), a.belief.array(), rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(eager.log_evidence, a.log_evidence, rtol=1e-10)
 
 
 @pytest.mark.slow
@@ -397,7 +400,9 @@ def test_batch_of_measurements_with_valid_mask():
 
 
 @pytest.mark.slow
-def test_team_kernel_equals_vmapped_kernel():
+def test_team_kernel_equals_vmapped_kernel(x64):
+    """The team kernel is ``vmap(step)``: equal to float64 rounding (the `x64` fixture; in
+    float32 the two programs' rounding differs enough to flip a few particles' moves)."""
     scenario = linear_scenario(sigma=0.1)
     a = 3
     states = jax.vmap(lambda k: pf.init(k, scenario, 200, 4))(
@@ -411,15 +416,17 @@ def test_team_kernel_equals_vmapped_kernel():
         keys, states, scenario, xy, y, valid)
     assert bool(tinfo.resampled.any())
     np.testing.assert_array_equal(tinfo.num_stages, sinfo.num_stages)
-    np.testing.assert_allclose(team.belief.array(), single.belief.array(), rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(team.log_evidence, single.log_evidence, rtol=1e-5)
+    assert team.belief.log_weights.dtype == jnp.float64
+    np.testing.assert_allclose(team.belief.array(), single.belief.array(), rtol=1e-10,
+                               atol=1e-10)
+    np.testing.assert_allclose(team.log_evidence, single.log_evidence, rtol=1e-10)
 
 
 @pytest.mark.slow
-def test_team_kernel_compacts_moves_without_changing_results():
+def test_team_kernel_compacts_moves_without_changing_results(x64):
     """Teams of >= 16 run moves only for the filters that need them (a gather into the
     smallest of A/4, A/2, A); each filter's result equals the uncompacted kernel's (two
-    teams of 8) up to float reassociation of the differently batched programs."""
+    teams of 8) up to float64 reassociation of the differently batched programs."""
     from infomarl.inference import decentralized as dc
 
     assert pf.move_batch_sizes(8) == (8,) and pf.move_batch_sizes(16) == (4, 8, 16)
@@ -442,8 +449,9 @@ def test_team_kernel_compacts_moves_without_changing_results():
                                   jnp.ones((8, 1), bool))
     assert 0 < moved < a * steps  # some filters moved, not all: the compaction was exercised
     both = jax.tree.map(lambda u, v: jnp.concatenate([u, v]), *halves)
+    assert team.belief.log_weights.dtype == jnp.float64
     for got, want in zip(jax.tree.leaves(team), jax.tree.leaves(both), strict=True):
-        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10)
 
 
 # -- the per-update information gain ----------------------------------------------------------
