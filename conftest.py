@@ -1,5 +1,6 @@
 """Repository-level pytest setup.
 
+* Tests compile with XLA's LLVM backend at optimization level 1 (see below).
 * The tutorials (executed by nbmake) belong to the slow set: ``pytest -m "not slow"`` is the
   quick set; a notebook runs a whole tutorial, so it is marked ``slow`` here (nbmake items
   carry no markers of their own).
@@ -10,7 +11,19 @@
   short files fill the end instead of one 90-second notebook running alone.
 """
 
+import os
+
 import pytest
+
+# The suite is bound by XLA compilation (each test builds its own filter, env or learner).
+# LLVM's optimization level 1 instead of XLA's default cuts the backend compile of a VM3-AC
+# training program by about 30 % and of a filter step by about 10 % here, and the compiled
+# programs ran as fast as at the default level in the same measurement; XLA's own HLO
+# passes are unchanged. Set before anything imports JAX (this conftest is loaded first);
+# the notebooks' kernels inherit it. A level already in XLA_FLAGS is left alone.
+_flags = os.environ.get("XLA_FLAGS", "")
+if "xla_backend_optimization_level" not in _flags:
+    os.environ["XLA_FLAGS"] = f"{_flags} --xla_backend_optimization_level=1".strip()
 
 #: Rough cost of one collected item, in units of a quick unit test (used only for ordering).
 NOTEBOOK_COST, SLOW_COST, QUICK_COST = 90, 30, 1

@@ -404,8 +404,8 @@ def test_sharded_team_step_equals_single_device():
     script runs in float64 (``JAX_ENABLE_X64``), where that cannot flip a move or a
     resampling index as float32 rounding can: 1e-10 relative.
     """
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
-               JAX_PLATFORMS="cpu", JAX_ENABLE_X64="1")
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4"
+    env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu", JAX_ENABLE_X64="1")
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     out = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], env=env, cwd=root,
                          capture_output=True, text=True, timeout=600)
