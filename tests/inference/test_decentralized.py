@@ -401,8 +401,9 @@ def test_sharded_team_step_equals_single_device():
 
     The gossip is bit-identical. Filter states agree to float reassociation only (each device
     runs its shard of agents as a smaller batch, which XLA vectorizes differently), so the
-    script runs in float64 (``JAX_ENABLE_X64``), where that cannot flip a move or a
-    resampling index as float32 rounding can: 1e-10 relative.
+    script runs in float64 (``JAX_ENABLE_X64``): float32 rounding differences can flip a
+    Metropolis accept or a resampling index, float64 ones (~1e-16) flip none here; 1e-10
+    relative.
     """
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4"
     env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu", JAX_ENABLE_X64="1")
