@@ -19,7 +19,7 @@ import pytest
 # LLVM's optimization level 1 instead of XLA's default cuts the backend compile of a VM3-AC
 # training program by about 30 % and of a filter step by about 10 % here, and the compiled
 # programs ran as fast as at the default level in the same measurement; XLA's own HLO
-# passes are unchanged. Set before anything imports JAX (this conftest is loaded first);
+# passes are unchanged. Set before JAX starts its backend (this conftest is loaded first);
 # the notebooks' kernels inherit it. A level already in XLA_FLAGS is left alone.
 _flags = os.environ.get("XLA_FLAGS", "")
 if "xla_backend_optimization_level" not in _flags:
