@@ -116,8 +116,6 @@ def test_schemes_reject_bad_input():
 # -- measurement sharing ----------------------------------------------------------------------
 @pytest.mark.slow
 def test_sharing_on_complete_graph_is_the_centralized_filter(x64):
-    # In float64 (the `x64` fixture): the scheme and the reference are different programs,
-    # and in float32 their rounding can flip a move and send particles down other paths.
     sc = plume_scenario()
     a, n, steps = 4, 256, 6
     scheme = dc.measurement_sharing(sc)

@@ -157,8 +157,6 @@ def test_static_parameters_do_not_degenerate_and_evidence_matches_grid():
 def test_same_key_is_bit_identical_and_jit_matches_eager(x64):
     # Informative measurements (sigma = 0.1 on a linear signal) so every step resamples and
     # moves: the comparison covers tempering, resampling and MCMC, not just reweighting.
-    # In float64 (the `x64` fixture): the eager and the compiled program round differently,
-    # and in float32 that can flip an accept or a resampling index.
     scenario = linear_scenario(sigma=0.1)
     xy = jnp.array([[1.0, 0.0], [2.0, 10.0], [1.5, 20.0]])
     y = jnp.array([1.2, 2.7, 1.9])
@@ -401,8 +399,7 @@ def test_batch_of_measurements_with_valid_mask():
 
 @pytest.mark.slow
 def test_team_kernel_equals_vmapped_kernel(x64):
-    """The team kernel is ``vmap(step)``: equal to float64 rounding (the `x64` fixture; in
-    float32 the two programs' rounding differs enough to flip a few particles' moves)."""
+    """The team kernel is ``vmap(step)``: equal to float64 rounding (the `x64` fixture)."""
     scenario = linear_scenario(sigma=0.1)
     a = 3
     states = jax.vmap(lambda k: pf.init(k, scenario, 200, 4))(
