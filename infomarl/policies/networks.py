@@ -15,8 +15,8 @@ import jax.numpy as jnp
 from infomarl._validation import check_positive_int
 from infomarl.types import Array, PRNGKey
 
-__all__ = ["mlp", "Actor", "Critic", "VariationalQ", "LOG_STD_MIN", "LOG_STD_MAX",
-           "LATENT_INPUTS"]
+__all__ = ["mlp", "mlp_at_slot_options", "Actor", "Critic", "VariationalQ", "LOG_STD_MIN",
+           "LOG_STD_MAX", "LATENT_INPUTS"]
 
 LOG_STD_MIN = -5.0
 LOG_STD_MAX = 2.0
@@ -51,6 +51,40 @@ def mlp(in_size: int, out_size: int, hidden: tuple[int, ...], *, key: PRNGKey) -
     width, depth = _widths(hidden)
     return eqx.nn.MLP(int(in_size), int(out_size), width, depth,
                       activation=_ReLU(), final_activation=_Identity(), key=key)
+
+
+def mlp_at_slot_options(net: eqx.nn.MLP, x: Array, start: int, num_slots: int,
+                        slot_size: int) -> Array:
+    """``net`` at every variant of ``x`` with one slot set to one option: ``[S, K, out]``.
+
+    ``x[start:start + S * K]`` holds ``S`` slots of ``K`` entries (one-hot options, or
+    zeros); entry ``[s, c]`` of the result is ``net(x')`` where ``x'`` is ``x`` with slot
+    ``s`` replaced by the one-hot of option ``c``. The same values as ``S * K`` calls of
+    ``net``, but the first layer, which is linear, runs once: a variant's pre-activation is
+    the base one plus the difference of two weight columns (``W x' = W x - W_s x_s + W_{s,c}``),
+    so each variant costs only the layers after the first. This is what the discrete actor
+    loss needs (every agent's every option with the others' options held), where the state
+    part of the input is most of the first layer.
+
+    Args:
+        net: a network built by :func:`mlp` (ReLU hidden layers, a linear output).
+        x: ``[in_size]`` the base input.
+        start, num_slots, slot_size: where the slots are (static ints).
+    """
+    first = net.layers[0]
+    width = first.weight.shape[0]
+    w = first.weight[:, start:start + num_slots * slot_size].reshape(width, num_slots,
+                                                                     slot_size)
+    held = jnp.einsum("hsk,sk->sh", w, x[start:start + num_slots * slot_size].reshape(
+        num_slots, slot_size))  # [S, H]: each slot's current contribution
+    pre = first(x)[None, None] - held[:, None, :] + jnp.transpose(w, (1, 2, 0))  # [S, K, H]
+
+    def rest(h):
+        for layer in net.layers[1:]:
+            h = layer(jax.nn.relu(h))
+        return h
+
+    return jax.vmap(jax.vmap(rest))(pre)
 
 
 def _widths(hidden: tuple[int, ...]) -> tuple[int, int]:
@@ -223,6 +257,14 @@ class Critic(eqx.Module):
     def __call__(self, state: Array, actions: Array) -> Array:
         return self.net(jnp.concatenate([jnp.ravel(state), jnp.ravel(actions)]))[0]
 
+    def at_own_options(self, state: Array, onehot: Array) -> Array:
+        """``[N, n]`` values with agent ``j`` playing option ``c`` and the others their options
+        in ``onehot [N, n]``: ``critic(state, onehot with row j = e_c)`` at every ``(j, c)``,
+        with one first-layer pass (:func:`mlp_at_slot_options`)."""
+        n, k = onehot.shape
+        x = jnp.concatenate([jnp.ravel(state), jnp.ravel(onehot)])
+        return mlp_at_slot_options(self.net, x, x.shape[0] - n * k, n, k)[..., 0]
+
 
 class VariationalQ(eqx.Module):
     """One-vs-rest variational distribution ``q^j(a^j | a^{-j}, s)`` of one agent ``j``.
@@ -256,3 +298,12 @@ class VariationalQ(eqx.Module):
         if self.discrete:
             return out
         return _gaussian_head(out, self.action_dim)
+
+    def at_slot_options(self, state: Array, rest: Array) -> Array:
+        """Discrete ``q``: logits ``[N, n, n]`` at every variant of ``rest [N, n]`` with slot
+        ``s`` set to option ``c`` (entry ``[s, c]``), with one first-layer pass
+        (:func:`mlp_at_slot_options`). The variant of the own (zeroed) slot is not an input
+        ``q`` is ever given; the caller ignores it."""
+        n, k = rest.shape
+        x = jnp.concatenate([jnp.ravel(state), jnp.ravel(rest)])
+        return mlp_at_slot_options(self.net, x, x.shape[0] - n * k, n, k)

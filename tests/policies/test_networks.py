@@ -15,6 +15,7 @@ from infomarl.policies.networks import (
     Critic,
     VariationalQ,
     mlp,
+    mlp_at_slot_options,
 )
 from infomarl.policies.vm3ac import losses as L
 from infomarl.policies.vm3ac.policy import Sample, init_policy
@@ -62,6 +63,31 @@ def test_critic_and_variational_q(key):
     qc = VariationalQ(6, 3, 2, False, (8,), key=key)
     mean, log_std = qc(jnp.ones(6), jnp.zeros(6))
     assert mean.shape == log_std.shape == (2,)
+
+
+def test_slot_options_equal_one_call_per_variant(key, x64):
+    """Every agent's every option with the others held: the one-first-layer evaluation gives
+    the values of one network call per variant (float64, so only the summation order of the
+    first layer differs: 1e-12)."""
+    num_agents, k, state_dim = 3, 4, 5
+    state = jax.random.normal(key, (state_dim,))
+    onehot = jax.nn.one_hot(jnp.array([1, 0, 3]), k)
+    critic = Critic(state_dim, num_agents * k, (8, 8), key=jax.random.key(1))
+    want = [[critic(state, onehot.at[j].set(jax.nn.one_hot(c, k))) for c in range(k)]
+            for j in range(num_agents)]
+    np.testing.assert_allclose(critic.at_own_options(state, onehot), want, rtol=0, atol=1e-12)
+    q = VariationalQ(state_dim, num_agents, k, True, (8,), key=jax.random.key(2))
+    rest = onehot.at[1].set(0.0)  # agent 1's input: its own slot zeroed
+    want = [[q(state, rest.at[j].set(jax.nn.one_hot(c, k))) for c in range(k)]
+            for j in range(num_agents)]
+    np.testing.assert_allclose(q.at_slot_options(state, rest), want, rtol=0, atol=1e-12)
+    # The helper on a plain network, slots in the middle of the input.
+    net = mlp(2 + 2 * 3 + 1, 2, (6,), key=jax.random.key(3))
+    x = jnp.concatenate([jnp.ones(2), jax.nn.one_hot(jnp.array([2, 0]), 3).ravel(), -jnp.ones(1)])
+    got = mlp_at_slot_options(net, x, 2, 2, 3)
+    assert got.shape == (2, 3, 2)
+    np.testing.assert_allclose(got[1, 2], net(x.at[5:8].set(jnp.array([0.0, 0.0, 1.0]))),
+                               atol=1e-12)
 
 
 @pytest.mark.slow

@@ -1,6 +1,7 @@
 """VM3-AC execution and configuration: act (agent order, latents, masks, bad input), the
 shared seed, the config, presets, env descriptions; the learner imports without flashbax."""
 
+import json
 import subprocess
 import sys
 
@@ -111,6 +112,8 @@ def test_shared_seed_gives_every_agent_the_same_latent():
     ({"beta_mi": -0.1}, "beta_mi"), ({"latent_dim": -1}, "latent_dim"),
     ({"gamma": 1.5}, "gamma"), ({"tau": 0.0}, "tau"), ({"hidden": ()}, "hidden"),
     ({"hidden": (8, 16)}, "hidden"), ({"bootstrap": "sometimes"}, "bootstrap"),
+    ({"q_hidden": ()}, "q_hidden"), ({"q_hidden": (0,)}, "q_hidden"),
+    ({"q_hidden": 32}, "q_hidden"), ({"q_hidden": (32, 16)}, "q_hidden"),
     ({"batch_size": 128, "buffer_size": 64}, "buffer_size"),
     ({"mi_bound": "exact"}, "mi_bound"), ({"latent": "uniform"}, "latent"),
     ({"latent_input": "sum"}, "latent_input"),
@@ -152,6 +155,12 @@ def test_masac_shares_everything_but_the_mi_and_the_latent():
         with pytest.raises(ValueError, match=name):
             vm3ac.masac_config(**{name: 1})
     assert VM3ACConfig.from_dict(cfg.to_dict()) == cfg
+    narrow = VM3ACConfig(q_hidden=[16, 16], hidden=(8,))  # q nets of their own width
+    assert narrow.q_widths == (16, 16) and VM3ACConfig(hidden=(8,)).q_widths == (8,)
+    assert VM3ACConfig.from_dict(json.loads(json.dumps(narrow.to_dict()))) == narrow
+    spec = EnvSpec(("a", "b"), 2, 4, True, False, 3, 0.0, 1.0)
+    qnets = vm3ac.init_params(jax.random.key(0), narrow, spec).qnets
+    assert qnets.net.width_size == 16 and qnets.net.depth == 2
     for family in vm3ac.PRESETS:
         v, m = vm3ac.preset(family), vm3ac.preset(family, "masac")
         same = {k for k in vm3ac.PRESETS[family]}

@@ -25,6 +25,20 @@ def _int(name, v, low):
         raise ValueError(f"`{name}` must be {kind} integer, got {v!r}")
 
 
+def _widths(name, value) -> tuple[int, ...]:
+    try:
+        widths = tuple(value)
+    except TypeError:
+        widths = None
+    if not widths or any(isinstance(h, bool) or not isinstance(h, int | np.integer) or h <= 0
+                         for h in widths):
+        raise ValueError(f"`{name}` must be a non-empty tuple of positive widths, got "
+                         f"{value!r}")
+    if len(set(widths)) != 1:
+        raise ValueError(f"`{name}` widths must be equal, got {value!r}")
+    return tuple(int(h) for h in widths)
+
+
 def _positive(name, v):
     if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
         raise ValueError(f"`{name}` must be a finite positive number, got {v!r}")
@@ -107,6 +121,11 @@ class VM3ACConfig:
             ``c(h) + T(h) z`` affine in ``z`` with coefficients linear in the trunk's
             features ``h``: a mixture latent costs one ``[out, z_size]`` product).
         hidden: hidden widths of every network (one width, repeated).
+        q_hidden: hidden widths of the variational ``q`` networks; ``None``: ``hidden``.
+            ``q`` only has to approximate ``p(a^j | a^{-j}, s)`` (any ``q`` gives a valid
+            lower bound), so it can be narrower than the critic; on a CPU the saving is
+            small (MPE preset, 4 vmapped seeds: 4.4 ms per update and seed at ``(32, 32)``
+            against 4.8 at ``(64, 64)``).
         bootstrap: how episode ends are read: ``"termination"`` (no bootstrap),
             ``"truncation"`` (always bootstrap: pure time limits, as in JaxMARL's MPE), or
             ``"auto"``: bootstrap where the env says the end was a truncation (PettingZoo
@@ -144,6 +163,7 @@ class VM3ACConfig:
     mixture_size: int = 8
     latent_input: str = "concat"
     hidden: tuple[int, ...] = (64, 64)
+    q_hidden: tuple[int, ...] | None = None
     bootstrap: str = "auto"
 
     def __post_init__(self):
@@ -189,14 +209,9 @@ class VM3ACConfig:
                 and math.isfinite(self.target_entropy)):
             raise ValueError(f"`target_entropy` must be finite or None, got "
                              f"{self.target_entropy!r}")
-        hidden = tuple(self.hidden)
-        if not hidden or any(isinstance(h, bool) or not isinstance(h, int | np.integer)
-                             or h <= 0 for h in hidden):
-            raise ValueError(f"`hidden` must be a non-empty tuple of positive widths, got "
-                             f"{self.hidden!r}")
-        if len(set(hidden)) != 1:
-            raise ValueError(f"`hidden` widths must be equal, got {self.hidden!r}")
-        object.__setattr__(self, "hidden", tuple(int(h) for h in hidden))
+        object.__setattr__(self, "hidden", _widths("hidden", self.hidden))
+        if self.q_hidden is not None:
+            object.__setattr__(self, "q_hidden", _widths("q_hidden", self.q_hidden))
         if self.bootstrap not in BOOTSTRAP_MODES:
             raise ValueError(f"unknown `bootstrap` {self.bootstrap!r}; choose from "
                              f"{BOOTSTRAP_MODES}")
@@ -213,6 +228,11 @@ class VM3ACConfig:
         if self.batch_size > self.buffer_size:
             raise ValueError(f"`batch_size` ({self.batch_size}) must not exceed `buffer_size` "
                              f"({self.buffer_size})")
+
+    @property
+    def q_widths(self) -> tuple[int, ...]:
+        """The variational ``q`` networks' hidden widths: ``q_hidden`` or ``hidden``."""
+        return self.hidden if self.q_hidden is None else self.q_hidden
 
     @property
     def use_mi(self) -> bool:
@@ -257,6 +277,8 @@ class VM3ACConfig:
         """JSON-ready fields."""
         d = dataclasses.asdict(self)
         d["hidden"] = list(self.hidden)
+        if self.q_hidden is not None:
+            d["q_hidden"] = list(self.q_hidden)
         return d
 
     @classmethod
@@ -267,8 +289,9 @@ class VM3ACConfig:
         if unknown:
             raise ValueError(f"unknown VM3ACConfig fields {unknown}")
         d = dict(d)
-        if "hidden" in d:
-            d["hidden"] = tuple(d["hidden"])
+        for name in ("hidden", "q_hidden"):
+            if d.get(name) is not None:
+                d[name] = tuple(d[name])
         return cls(**d)
 
 
@@ -315,7 +338,11 @@ VM3AC_EXTRAS: dict[str, dict] = {
     # 0/16 on both; penalty k = -10: 16/16).
     "matrix": dict(beta_mi=0.1, mi_warmup_updates=1000, mi_warmup_alpha=0.01,
                    latent="categorical", num_latents=8),
-    "mpe": dict(beta_mi=0.05, latent="gaussian", latent_dim=4, mixture_size=8),
+    # The bilinear actor: a mixture latent costs one small product, not an actor pass (4
+    # vmapped seeds: 4.8 ms per update and seed against 14.4 with "concat"; the 10^6-step
+    # benchmark run used it).
+    "mpe": dict(beta_mi=0.05, latent="gaussian", latent_dim=4, mixture_size=8,
+                latent_input="bilinear"),
     "smax": dict(beta_mi=0.05, latent="categorical", num_latents=8),
 }
 

@@ -32,7 +32,8 @@ from infomarl.policies.vm3ac.policy import Policy, Sample, gaussian_logpdf, samp
 from infomarl.types import Array
 
 __all__ = ["rest_inputs", "log_q", "policy_entropies", "mi_bound_terms", "soft_target",
-           "critic_loss", "actor_loss_discrete", "actor_loss_continuous", "variational_loss",
+           "critic_loss", "actor_loss_discrete", "actor_loss_continuous",
+           "actor_objective_continuous", "variational_loss",
            "temperature_loss", "q_values", "mixture_probs", "discrete_action_mi",
            "discrete_latent_mi", "entropy"]
 
@@ -158,6 +159,24 @@ def critic_loss(critics: Critic, state: Array, enc: Array, target: Array) -> Arr
     return 0.5 * jnp.mean((q - jax.lax.stop_gradient(target)[:, None]) ** 2)
 
 
+def _log_q_at_own_options(qnets: VariationalQ, state: Array, onehot: Array,
+                          index: Array) -> Array:
+    """``sum_k log q^k(a^k | a^{-k}, s)`` at every joint action with agent ``j`` playing
+    option ``c`` and the others their options in ``onehot [N, n]`` (``index [N]``):
+    ``[N (j), n (c)]``. For ``k = j`` the input of ``q^k`` does not change (its own slot is
+    zeroed) and the term is ``log q^j(c | a^{-j}, s)``; for ``k != j`` agent ``j``'s option
+    is in the input (:meth:`VariationalQ.at_slot_options`, one first-layer pass per ``k``)."""
+    n, k = onehot.shape
+    rest = rest_inputs(onehot).reshape(n, n, k)  # [k, N, n]: agent k's input, own slot zeroed
+
+    def per_agent(q, r, i, me):
+        varied = jax.nn.log_softmax(q.at_slot_options(state, r))[..., i]  # [N (j), n (c)]
+        own = jax.nn.log_softmax(q(state, r))  # [n]: agent k playing c
+        return jnp.where((jnp.arange(n) == me)[:, None], own[None, :], varied)
+
+    return jnp.sum(jax.vmap(per_agent)(qnets, rest, index, jnp.arange(n)), axis=0)
+
+
 def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, obs: Array,
                         state: Array, z: Array, zs: Array, log_w: Array, index: Array,
                         mask: Array | None, *, alpha, beta: float, bound: str,
@@ -182,26 +201,18 @@ def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, ob
         index: ``[B, N]`` sampled options of the current policies (constants);
         mask: ``[B, N, n]`` available actions or ``None``.
     """
-    n = obs.shape[1]
-
     def one(o, s, zz, zm, lw, idx, m):
         feats = policy.features(o)  # once, for the sample's latent and every mixture latent
         logits = policy.dist_from_features(feats, zz, m)
         k = logits.shape[-1]
         logp = jax.nn.log_softmax(logits)  # [N, K]
         base = jax.nn.one_hot(idx, k, dtype=jnp.float32)  # [N, K]
-        # Joint actions with agent j playing c: [N (j), K (c), N, K].
-        cand = jnp.broadcast_to(base, (n, k, n, k))
-        own = jnp.eye(n, dtype=bool)[:, None, :, None]
-        cand = jnp.where(own, jnp.eye(k, dtype=jnp.float32)[None, :, None, :], cand)
-        q = jax.vmap(jax.vmap(lambda e: jnp.min(q_values(critics, s, e))))(cand)  # [N, K]
+        # min_k Q_k at the joint actions with agent j playing c: [N (j), K (c)].
+        q = jnp.min(jax.vmap(lambda c: c.at_own_options(s, base))(critics), axis=0)
         value = reward_weight * q - alpha * logp
         extra = 0.0
         if use_mi:
-            # log q^k(a^k | rest) for every candidate: [N (j), K (c), N (k)].
-            lq = jax.vmap(jax.vmap(lambda e: jnp.sum(
-                e * jax.nn.log_softmax(_q_out(qnets, s, e)), axis=-1)))(cand)
-            value = value + beta * jnp.sum(lq, axis=-1)
+            value = value + beta * _log_q_at_own_options(qnets, s, base, idx)
             if bound == "paper":
                 value = value - beta * logp
             else:
@@ -228,6 +239,19 @@ def actor_loss_continuous(policy: Policy, critics: Critic, qnets: VariationalQ, 
         zs, log_w: mixture latents ``[B, M, z_size]`` and log weights ``[B, M]``;
         noise: ``[B, N, d]`` standard normal draws.
     """
+    return actor_objective_continuous(policy, critics, qnets, obs, state, z, zs, log_w, noise,
+                                      alpha=alpha, beta=beta, bound=bound, use_mi=use_mi,
+                                      reward_weight=reward_weight)[0]
+
+
+def actor_objective_continuous(policy: Policy, critics: Critic, qnets: VariationalQ,
+                               obs: Array, state: Array, z: Array, zs: Array, log_w: Array,
+                               noise: Array, *, alpha, beta: float, bound: str, use_mi: bool,
+                               reward_weight=1.0) -> tuple[Array, Sample]:
+    """:func:`actor_loss_continuous` and the joint actions it drew: ``(loss, sample)`` with
+    ``sample`` a :class:`~infomarl.policies.vm3ac.policy.Sample` of leading axis ``B`` (for
+    ``jax.value_and_grad(..., has_aux=True)``: the learner reads the entropy estimate
+    ``-sample.logp`` and fits the variational ``q`` to ``sample`` without drawing again)."""
     def one(o, s, zz, zm, lw, eps):
         feats = policy.features(o)  # once, for the sample's latent and every mixture latent
         smp = sample_from_noise(policy, o, zz, eps, features=feats)
@@ -236,9 +260,10 @@ def actor_loss_continuous(policy: Policy, critics: Critic, qnets: VariationalQ, 
         if use_mi:
             h = policy_entropies(policy, o, zz, zm, lw, smp, bound, features=feats)
             value = value + beta * jnp.sum(mi_bound_terms(h, log_q(qnets, s, smp, False)))
-        return -value
+        return -value, smp
 
-    return jnp.mean(jax.vmap(one)(obs, state, z, zs, log_w, noise))
+    values, samples = jax.vmap(one)(obs, state, z, zs, log_w, noise)
+    return jnp.mean(values), samples
 
 
 def variational_loss(qnets: VariationalQ, state: Array, sample: Sample, discrete: bool) -> Array:

@@ -82,7 +82,7 @@ def init_params(key: PRNGKey, config: VM3ACConfig, spec: EnvSpec) -> Params:
     critics = eqx.filter_vmap(lambda k: Critic(spec.state_dim, n * a, config.hidden, key=k))(
         jax.random.split(key_critic, 2))
     qnets = eqx.filter_vmap(lambda k: VariationalQ(spec.state_dim, n, a, spec.discrete,
-                                                   config.hidden, key=k))(
+                                                   config.q_widths, key=k))(
         jax.random.split(key_q, n))
     return Params(policy, critics, critics, qnets,
                   jnp.asarray(math.log(config.alpha), jnp.float32))
@@ -209,25 +209,39 @@ class _Updater:
     def masks(self, batch: dict, prefix: str):
         return batch.get(prefix + "mask") if self.spec.action_masks else None
 
-    def sample_batch(self, key, policy, obs, z, mask):
-        b = obs.shape[0]
-        if mask is None:
-            return jax.vmap(lambda k, o, zz: sample_actions(k, policy, o, zz))(
-                jax.random.split(key, b), obs, z)
-        return jax.vmap(lambda k, o, zz, m: sample_actions(k, policy, o, zz, m))(
-            jax.random.split(key, b), obs, z, mask)
+    def noise(self, key, b: int) -> Array:
+        """The sampling noise of ``b`` joint actions, one key per transition, as
+        :func:`~infomarl.policies.vm3ac.policy.sample_actions` draws it: ``[B, N]`` uniform
+        (discrete) or ``[B, N, d]`` standard normal."""
+        n, d = self.spec.num_agents, self.spec.action_dim
+        shape = (n,) if self.spec.discrete else (n, d)
+        draw = jax.random.uniform if self.spec.discrete else jax.random.normal
+        return jax.vmap(lambda k: draw(k, shape))(jax.random.split(key, b))
 
-    def bound(self, policy, qnets, obs, states, z, zs, lw, smp, mask):
-        """``[B, N]`` per-agent bound terms of joint samples ``smp``."""
+    def sample_batch(self, key, policy, obs, z, mask, features=None):
+        """Joint actions ``[B, ...]`` of ``obs [B, N, O]`` under latents ``z [B, Z]``;
+        ``features``: ``policy.features`` of ``obs`` (``[B, N, F]``) if already computed."""
+        if features is None:
+            features = jax.vmap(policy.features)(obs)
+        return jax.vmap(lambda o, zz, e, m, f: sample_from_noise(policy, o, zz, e, m,
+                                                                  features=f))(
+            obs, z, self.noise(key, obs.shape[0]), mask, features)
+
+    def bound(self, policy, qnets, obs, states, z, zs, lw, smp, mask, features=None):
+        """``[B, N]`` per-agent bound terms of joint samples ``smp`` (``features`` as in
+        :meth:`sample_batch`)."""
         bound, discrete = self.config.mi_bound, self.spec.discrete
         if mask is None:
             mask = jnp.ones(smp.index.shape + (self.spec.action_dim,), bool)
+        if features is None:
+            features = jax.vmap(policy.features)(obs)
 
-        def one(o, s, zz, zm, w, sm, m):
-            h = L.policy_entropies(policy, o, zz, zm, w, sm, bound, m if discrete else None)
+        def one(o, s, zz, zm, w, sm, m, f):
+            h = L.policy_entropies(policy, o, zz, zm, w, sm, bound, m if discrete else None,
+                                   features=f)
             return L.mi_bound_terms(h, L.log_q(qnets, s, sm, discrete))
 
-        return jax.vmap(one)(obs, states, z, zs, lw, smp, mask)
+        return jax.vmap(one)(obs, states, z, zs, lw, smp, mask, features)
 
     # -- the steps ------------------------------------------------------------------------
     def critic_step(self, key, params: Params, opt_state, batch: dict, beta):
@@ -238,12 +252,13 @@ class _Updater:
         next_mask = self.masks(batch, "next_")
         key_z, key_a = jax.random.split(key)
         z, zs, lw = self.latents(key_z, next_obs.shape[0])
-        nxt = self.sample_batch(key_a, params.policy, next_obs, z, next_mask)
+        feats = jax.vmap(params.policy.features)(next_obs)  # shared by the draw and the bound
+        nxt = self.sample_batch(key_a, params.policy, next_obs, z, next_mask, feats)
         q_next = jax.vmap(lambda s, e: L.q_values(params.target_critics, s, e))(next_states,
                                                                                nxt.enc)
         if c.use_mi:
             bound_next = jnp.sum(self.bound(params.policy, params.qnets, next_obs, next_states,
-                                            z, zs, lw, nxt, next_mask), axis=-1)
+                                            z, zs, lw, nxt, next_mask, feats), axis=-1)
         else:
             bound_next = jnp.zeros(next_obs.shape[0])
         y = L.soft_target(q_next, nxt.logp, bound_next, batch["reward"], batch["terminated"],
@@ -256,8 +271,10 @@ class _Updater:
 
     def actor_step(self, key, params: Params, opt_state, batch: dict, beta,
                    reward_weight=1.0):
-        """One actor update: ``(policy, opt_state, loss, entropy [B, N])``; ``reward_weight``
-        multiplies the critic's value in the objective (0 in the MI warm-up)."""
+        """One actor update: ``(policy, opt_state, loss, entropy [B, N], sample)``;
+        ``reward_weight`` multiplies the critic's value in the objective (0 in the MI
+        warm-up). ``sample`` is the batch of joint actions the objective drew from the
+        current policies (a constant), which the variational-q step then fits."""
         c, spec = self.config, self.spec
         # The warm-up has its own temperature (``mi_warmup_alpha``).
         alpha = (jnp.exp(params.log_alpha) * reward_weight
@@ -277,27 +294,26 @@ class _Updater:
                 obs, z, mask if mask is not None else jnp.ones(
                     (b, spec.num_agents, spec.action_dim), bool))
         else:
-            noise = jax.random.normal(key_a, (b, spec.num_agents, spec.action_dim))
-            (loss, ent), grads = jax.value_and_grad(self._continuous_loss, has_aux=True)(
-                params.policy, params, obs, states, z, zs, lw, noise, kw)
+            noise = self.noise(key_a, b)
+            (loss, cur), grads = jax.value_and_grad(L.actor_objective_continuous,
+                                                    has_aux=True)(
+                params.policy, params.critics, params.qnets, obs, states, z, zs, lw, noise,
+                **kw)
+            ent = -cur.logp
         updates, opt_state = self.opts.actor.update(grads, opt_state, params.policy)
-        return optax.apply_updates(params.policy, updates), opt_state, loss, ent
+        return (optax.apply_updates(params.policy, updates), opt_state, loss, ent,
+                jax.lax.stop_gradient(cur))
 
-    @staticmethod
-    def _continuous_loss(policy, params, obs, states, z, zs, lw, noise, kw):
-        loss = L.actor_loss_continuous(policy, params.critics, params.qnets, obs, states, z,
-                                       zs, lw, noise, **kw)
-        smp = jax.vmap(lambda o, zz, e: sample_from_noise(policy, o, zz, e))(obs, z, noise)
-        return loss, jax.lax.stop_gradient(-smp.logp)
-
-    def q_step(self, key, params: Params, opt_state, batch: dict):
-        """One variational-q update on fresh joint samples: ``(qnets, opt_state, loss)``."""
-        obs, mask = batch["obs"], self.masks(batch, "")
-        key_z, key_a = jax.random.split(key)
-        z, _, _ = self.latents(key_z, obs.shape[0])
-        smp = self.sample_batch(key_a, params.policy, obs, z, mask)
-        loss, grads = jax.value_and_grad(L.variational_loss)(params.qnets, batch["state"], smp,
-                                                             self.spec.discrete)
+    def q_step(self, key, params: Params, opt_state, batch: dict, sample=None):
+        """One variational-q update on joint samples of the current policies (``sample``, or
+        fresh ones when ``None``): ``(qnets, opt_state, loss)``."""
+        if sample is None:
+            obs, mask = batch["obs"], self.masks(batch, "")
+            key_z, key_a = jax.random.split(key)
+            z, _, _ = self.latents(key_z, obs.shape[0])
+            sample = self.sample_batch(key_a, params.policy, obs, z, mask)
+        loss, grads = jax.value_and_grad(L.variational_loss)(params.qnets, batch["state"],
+                                                             sample, self.spec.discrete)
         updates, opt_state = self.opts.q.update(grads, opt_state, params.qnets)
         return optax.apply_updates(params.qnets, updates), opt_state, loss
 
@@ -334,13 +350,17 @@ class _Updater:
 
         def actor_part(args):
             params, opt = args
-            policy, a_opt, a_loss, ent = self.actor_step(key_actor, params, opt.actor, batch,
-                                                         actor_beta, reward_weight)
+            policy, a_opt, a_loss, ent, drawn = self.actor_step(
+                key_actor, params, opt.actor, batch, actor_beta, reward_weight)
             if c.use_mi:
                 q_opt, qnets = opt.q, params.qnets
-                for k in jax.random.split(key_q, c.q_steps):  # q refit faster than the actor
+                # q refit faster than the actor: the first step on the joint actions the actor
+                # step drew (from the same, not yet updated, policies), further ones on fresh
+                # draws.
+                for i, k in enumerate(jax.random.split(key_q, c.q_steps)):
                     qnets, q_opt, q_loss = self.q_step(
-                        k, eqx.tree_at(lambda p: p.qnets, params, qnets), q_opt, batch)
+                        k, eqx.tree_at(lambda p: p.qnets, params, qnets), q_opt, batch,
+                        drawn if i == 0 else None)
             else:
                 qnets, q_opt, q_loss = params.qnets, opt.q, jnp.zeros(())
             if c.learn_alpha:
