@@ -197,26 +197,36 @@ class _Updater:
 
     # -- latents --------------------------------------------------------------------------
     def latents(self, key: PRNGKey, b: int):
-        """``z [B, Z]`` from the prior and the marginal's mixture ``(zs [B, M, Z], lw [B, M])``."""
+        """``z [B, Z]`` from the prior, one per transition, and the marginal's mixture
+        ``(zs [B, M, Z], lw [B, M])``.
+
+        Each transition's mixture holds its own ``z`` and, for a Gaussian latent, ``K =
+        mixture_size`` prior draws shared by the batch: each transition's estimate of its
+        marginal policy is distributed as with draws of its own (only the estimates of
+        different transitions become correlated), and an update draws ``B Z + K Z`` normals
+        instead of ``B (K + 1) Z`` (at the MPE preset the per-transition draws were about a
+        tenth of a VM3-AC update on a CPU)."""
         c = self.config
         key_z, key_m = jax.random.split(key)
         z = jax.vmap(lambda k: draw_latent(k, c.latent, c.z_size))(jax.random.split(key_z, b))
-        zs, lw = jax.vmap(lambda k, zz: mixture_latents(k, zz, c.latent, c.z_size,
-                                                        c.mixture_size))(
-            jax.random.split(key_m, b), z)
-        return z, zs, lw
+        zs, lw = mixture_latents(key_m, z[0], c.latent, c.z_size, c.mixture_size)  # [M, Z]
+        if c.latent == "gaussian" and c.z_size:  # row 0 is z[0]: every row gets its own z
+            zs = jnp.concatenate([z[:, None], jnp.broadcast_to(zs[1:], (b,) + zs[1:].shape)],
+                                 axis=1)
+        else:  # a categorical latent's every value, or no latent (zs = z, empty)
+            zs = jnp.broadcast_to(zs, (b,) + zs.shape)
+        return z, zs, jnp.broadcast_to(lw, (b,) + lw.shape)
 
     def masks(self, batch: dict, prefix: str):
         return batch.get(prefix + "mask") if self.spec.action_masks else None
 
     def noise(self, key, b: int) -> Array:
-        """The sampling noise of ``b`` joint actions, one key per transition, as
-        :func:`~infomarl.policies.vm3ac.policy.sample_actions` draws it: ``[B, N]`` uniform
-        (discrete) or ``[B, N, d]`` standard normal."""
+        """The sampling noise of ``b`` joint actions (one draw for the batch): ``[B, N]``
+        uniform (discrete, for inverse-CDF sampling) or ``[B, N, d]`` standard normal."""
         n, d = self.spec.num_agents, self.spec.action_dim
-        shape = (n,) if self.spec.discrete else (n, d)
-        draw = jax.random.uniform if self.spec.discrete else jax.random.normal
-        return jax.vmap(lambda k: draw(k, shape))(jax.random.split(key, b))
+        if self.spec.discrete:
+            return jax.random.uniform(key, (b, n))
+        return jax.random.normal(key, (b, n, d))
 
     def sample_batch(self, key, policy, obs, z, mask, features=None):
         """Joint actions ``[B, ...]`` of ``obs [B, N, O]`` under latents ``z [B, Z]``;
