@@ -13,10 +13,11 @@
   CPU), ``MPE_SEEDS`` seeds vmapped: final mean per-agent return of 50 evaluation episodes per
   seed (``z = 0`` and ``z*``), the training curves (``benchmarks/out/vm3ac_mpe.png``), and
   throughput after compilation (env steps/s with updates, time per update, VM3-AC / MASAC).
-  VM3-AC runs with both actor architectures (``latent_input="concat"``, the default, and
-  ``"bilinear"``: a latent-free observation trunk shared by the mixture's latents).
+  VM3-AC runs with both actor architectures (``latent_input="bilinear"``, the MPE preset's: a
+  latent-free observation trunk shared by the mixture's latents, and ``"concat"``).
 - **SMAX** ``3m`` and ``2s3z`` (JaxMARL, heuristic enemy): win rate of 32 evaluation episodes
-  per seed after ``SMAX_STEPS`` env steps per seed, MASAC and VM3-AC (marginal).
+  per seed after ``SMAX_STEPS`` env steps per seed, MASAC and VM3-AC (marginal), or those of
+  ``--smax-runs``.
 - **Throughput** at the MPE preset (``simple_spread``, 16 envs, 2 updates per iteration,
   batch 256): after compilation, the median over ``THROUGHPUT_REPEATS`` chunks of 125
   iterations of the env steps per second with updates and the wall time per update (and per
@@ -167,8 +168,10 @@ def _evaluate(state, env, seeds, episodes, modes=("zero", "best")):
 MPE_RUNS = {"masac": ALGOS["masac"], "vm3ac_marginal": ALGOS["vm3ac_marginal"],
             "vm3ac_marginal_bilinear": ("vm3ac", {"mi_bound": "marginal",
                                                 "latent_input": "bilinear"}),
+            "vm3ac_marginal_concat": ("vm3ac", {"mi_bound": "marginal",
+                                              "latent_input": "concat"}),
             "vm3ac_paper_bilinear": ("vm3ac", {"mi_bound": "paper", "latent_input": "bilinear"})}
-MPE_DEFAULT_RUNS = ("masac", "vm3ac_marginal", "vm3ac_marginal_bilinear")
+MPE_DEFAULT_RUNS = ("masac", "vm3ac_marginal", "vm3ac_marginal_concat")  # the preset: bilinear
 
 
 def _mpe(run_names=MPE_DEFAULT_RUNS) -> dict:
@@ -272,14 +275,17 @@ def _throughput() -> dict:
     return out
 
 
-def _smax(maps=("3m", "2s3z")) -> dict:
+SMAX_RUNS = ("masac", "vm3ac_marginal")
+
+
+def _smax(maps=("3m", "2s3z"), runs=SMAX_RUNS) -> dict:
     from infomarl.experiments.train import make_env
 
     out = {"env_steps_per_seed": SMAX_STEPS, "seeds": SMAX_SEEDS}
     for map_name in maps:
         env = make_env(f"smax:{map_name}")
         res = {}
-        for name in ("masac", "vm3ac_marginal"):
+        for name in runs:
             algorithm, extra = ALGOS[name]
             cfg = vm3ac.preset("smax", algorithm, total_steps=SMAX_STEPS,
                                buffer_size=SMAX_STEPS, learning_starts=2_000, **extra)
@@ -300,6 +306,8 @@ def main(argv: list[str] | None = None) -> None:
                         help=f"comma-separated, of {', '.join(MPE_RUNS)}")
     parser.add_argument("--smax-steps", type=int, default=SMAX_STEPS)
     parser.add_argument("--smax-maps", default="3m,2s3z")
+    parser.add_argument("--smax-runs", default=",".join(SMAX_RUNS),
+                        help=f"comma-separated, of {', '.join(SMAX_RUNS)}")
     args = parser.parse_args(argv or [])
     unknown = set(args.mpe_runs.split(",")) - set(MPE_RUNS)
     if unknown:
@@ -317,7 +325,11 @@ def main(argv: list[str] | None = None) -> None:
         plot_mpe(figures["mpe"], out / "vm3ac_mpe.png")
         figures["mpe"]["figure"] = str(out / "vm3ac_mpe.png")
     if "smax" in parts:
-        figures["smax"] = _smax(tuple(args.smax_maps.split(",")))
+        runs = tuple(args.smax_runs.split(","))
+        if set(runs) - set(SMAX_RUNS):
+            parser.error(f"--smax-runs: unknown {sorted(set(runs) - set(SMAX_RUNS))}; choose "
+                         f"from {list(SMAX_RUNS)}")
+        figures["smax"] = _smax(tuple(args.smax_maps.split(",")), runs)
     if "throughput" in parts:
         figures["throughput"] = _throughput()
     figures["total_s"] = time.perf_counter() - start
