@@ -339,7 +339,7 @@ VM3AC_EXTRAS: dict[str, dict] = {
     "matrix": dict(beta_mi=0.1, mi_warmup_updates=1000, mi_warmup_alpha=0.01,
                    latent="categorical", num_latents=8),
     # The bilinear actor: a mixture latent costs one small product, not an actor pass (4
-    # vmapped seeds: 4.8 ms per update and seed against 14.4 with "concat"; the 10^6-step
+    # vmapped seeds: 4.4 ms per update and seed against 9.4 with "concat"; the 10^6-step
     # benchmark run used it).
     "mpe": dict(beta_mi=0.05, latent="gaussian", latent_dim=4, mixture_size=8,
                 latent_input="bilinear"),
