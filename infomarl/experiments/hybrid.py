@@ -178,7 +178,8 @@ def rollout(key, env: HybridPlumeSearch, decide, source):
     """One episode from ``env.reset(key, source)`` under ``decide``; jittable.
 
     Returns:
-        dict: ``error [T, A]`` (m, every low-level step), ``decisions [M, A]``, and the final
+        dict: ``error [T, A]`` (m, every low-level step), ``decisions [M, A]``, ``reward
+        [M, A]`` (the env's per-agent rewards, :class:`HybridRewardConfig`), and the final
         cumulative ``energy``, ``exposure``, ``messages``, ``distance`` ``[A]``.
     """
     key_reset, key_run = jax.random.split(key)
@@ -189,12 +190,13 @@ def rollout(key, env: HybridPlumeSearch, decide, source):
         k_dec, k_step = jax.random.split(k)
         arr = jnp.stack([obs[a] for a in env.agents])
         decisions = decide(k_dec, arr)
-        state, _, infos, trace = env.macro_step(k_step, state, decisions)
-        return (env.get_obs(state), state), (trace["estimate_error"], decisions)
+        state, reward, infos, trace = env.macro_step(k_step, state, decisions)
+        return (env.get_obs(state), state), (trace["estimate_error"], decisions, reward)
 
-    (_, state), (errors, decisions) = jax.lax.scan(
+    (_, state), (errors, decisions, rewards) = jax.lax.scan(
         body, (obs, state), jax.random.split(key_run, env.num_macro_steps))
     return {"error": errors.reshape(-1, env.base.num_agents), "decisions": decisions,
+            "reward": rewards,
             "energy": state.energy, "exposure": state.exposure,
             "messages": state.base.messages, "distance": state.base.distance}
 
@@ -212,7 +214,9 @@ def _interval(x) -> dict:
 def episode_metrics(out: dict) -> dict:
     """Team figures of one rollout: ``final_error`` (m, team mean at the end),
     ``steps_to_localize`` (first low-level step with team-mean error < 5 m, NaN if never),
-    ``energy``, ``exposure``, ``messages`` (team sums), decision frequencies."""
+    ``energy``, ``exposure``, ``messages`` (team sums), ``return`` (the learner's objective:
+    the team reward, the mean over agents, summed over the decisions, undiscounted; NaN
+    without ``reward``), decision frequencies."""
     err = np.asarray(out["error"]).mean(axis=1)
     below = np.nonzero(err < LOCALIZED_M)[0]
     dec = np.asarray(out["decisions"]).ravel()
@@ -220,6 +224,8 @@ def episode_metrics(out: dict) -> dict:
             "steps_to_localize": float(below[0] + 1) if below.size else np.nan,
             "energy": float(np.sum(out["energy"])), "exposure": float(np.sum(out["exposure"])),
             "messages": float(np.sum(out["messages"])),
+            "return": (float(np.asarray(out["reward"]).mean(axis=1).sum()) if "reward" in out
+                       else np.nan),
             "decision_frequency": {d: float(np.mean(dec == i)) for i, d in enumerate(DECISIONS)}}
 
 
@@ -260,7 +266,7 @@ def evaluate_policies(key, env: HybridPlumeSearch, policies: dict, episodes: int
 
     Returns:
         name -> ``final_error``, ``steps_to_localize``, ``energy``, ``messages``,
-        ``exposure`` (each ``{"mean", "ci95", "n"}``; ``steps_to_localize`` over the
+        ``exposure``, ``return`` (each ``{"mean", "ci95", "n"}``; ``steps_to_localize`` over the
         localized episodes), ``localized_fraction``, ``decision_frequency``, ``seconds``.
 
     Raises:
@@ -291,7 +297,7 @@ def evaluate_policies(key, env: HybridPlumeSearch, policies: dict, episodes: int
                 bar.update(1)
             res = {m: _interval([r[m] for r in rows])
                    for m in ("final_error", "steps_to_localize", "energy", "messages",
-                             "exposure")}
+                             "exposure", "return")}
             res["localized_fraction"] = float(np.mean([np.isfinite(r["steps_to_localize"])
                                                        for r in rows]))
             res["decision_frequency"] = {d: float(np.mean([r["decision_frequency"][d]
@@ -313,11 +319,12 @@ def markdown_table(results: dict) -> str:
     for scenario, res in results.items():
         lines += [f"### {scenario}", "",
                   "| policy | final error (m) | steps to 5 m | localized | energy | messages "
-                  "| exposure |", "|---|---|---|---|---|---|---|"]
+                  "| exposure | return |", "|---|---|---|---|---|---|---|---|"]
         for name, r in res.items():
+            ret = r.get("return", {"mean": None})
             lines.append(f"| {name} | {cell(r['final_error'])} | {cell(r['steps_to_localize'])}"
                          f" | {r['localized_fraction']:.0%} | {cell(r['energy'])} | "
-                         f"{cell(r['messages'])} | {cell(r['exposure'])} |")
+                         f"{cell(r['messages'])} | {cell(r['exposure'])} | {cell(ret)} |")
         lines.append("")
     return "\n".join(lines)
 

@@ -48,7 +48,7 @@ from infomarl.envs.plume_search import PlumeSearch, PlumeSearchState
 from infomarl.policies.heuristics import Heuristic, check_plan, info_gain_motion
 from infomarl.types import Array, PRNGKey
 
-__all__ = ["FOLLOW", "HOLD", "COMMUNICATE", "QUIET", "DECISIONS", "SCHEDULES",
+__all__ = ["FOLLOW", "HOLD", "COMMUNICATE", "QUIET", "DECISIONS", "SCHEDULES", "GAIN_MEASURES",
            "HybridRewardConfig", "HybridState", "HybridPlumeSearch", "decision_masks",
            "normalized_entropy"]
 
@@ -56,6 +56,8 @@ FOLLOW, HOLD, COMMUNICATE, QUIET = 0, 1, 2, 3
 #: Decision names, indexed by action.
 DECISIONS = ("follow", "hold", "communicate", "quiet")
 SCHEDULES = ("entropy", "constant")
+#: What the reward's information term counts (``HybridRewardConfig.gain``).
+GAIN_MEASURES = ("entropy", "filter")
 OBS_SIZE = 8 + len(DECISIONS)
 
 
@@ -65,8 +67,8 @@ class HybridRewardConfig:
 
     ``r = s_info * information * gain - error * e - s_cost * (energy * E + exposure * X)``
 
-    with, over the macro step: ``gain`` the agent's own information gain (nats, the sum of
-    ``D_KL`` of its updates); ``e`` the distance (m) from the agent's estimate (belief mean)
+    with, over the macro step: ``gain`` the agent's own information gain (nats) as
+    ``gain`` says; ``e`` the distance (m) from the agent's estimate (belief mean)
     to the true source at the macro step's end; ``E = move_energy * distance (m) +
     sense_energy * measurements + transmit_energy * messages`` (energy units); ``X =
     move_exposure * distance (m) + transmit_exposure * messages`` (exposure units). The
@@ -74,6 +76,19 @@ class HybridRewardConfig:
     normalized posterior entropy at the macro step's start (:func:`normalized_entropy`: 1 at
     the prior, 0 at ``confident_sd``), so information dominates early and costs once the
     agent is confident; ``"constant"`` sets both to 1.
+
+    ``gain="filter"`` (default) counts the sum of the filter's per-update
+    ``information_gain`` (``UpdateInfo``, the KL of each update), the direct reading of the
+    position paper. ``gain="entropy"`` counts the drop of the agent's posterior entropy over
+    the macro step: the Gaussian entropy of its belief covariance (nats), clipped to the range
+    between the prior and ``confident_sd`` that the schedule uses, so an episode's total is
+    at most that range (9.7 nats in the default scenario). Both are in nats. Under ``FOLLOW``
+    in the default task (48 releases) they average alike, 7.3 (filter) and 6.8 (entropy)
+    nats per agent and episode, but the filter's estimate from 128 particles has rare spikes
+    of tens of nats on one update (99 nats measured, where the whole posterior holds under
+    10 above the floor): per episode its sd is 8.7 nats against 4.0 and its largest total 103
+    nats against 9.7. The spread of episode returns drops less, 4.9 to 4.1: the releases
+    differ.
 
     Attributes:
         information: reward per nat of information gain.
@@ -87,6 +102,7 @@ class HybridRewardConfig:
         transmit_exposure: exposure per message sent.
         schedule: ``"entropy"`` or ``"constant"``.
         confident_sd: position s.d. (m) at which the normalized entropy reaches 0.
+        gain: ``"entropy"`` or ``"filter"`` (``GAIN_MEASURES``), see above.
     """
 
     information: float = 1.0
@@ -100,10 +116,11 @@ class HybridRewardConfig:
     transmit_exposure: float = 0.03
     schedule: str = "entropy"
     confident_sd: float = 1.0
+    gain: str = "filter"
 
     def __post_init__(self):
         for name, value in asdict(self).items():
-            if name == "schedule":
+            if name in ("schedule", "gain"):
                 continue
             if (isinstance(value, bool) or not isinstance(value, int | float)
                     or not math.isfinite(value) or value < 0):
@@ -112,6 +129,8 @@ class HybridRewardConfig:
             raise ValueError(f"`confident_sd` must be > 0, got {self.confident_sd!r}")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"unknown `schedule` {self.schedule!r}; choose from {SCHEDULES}")
+        if self.gain not in GAIN_MEASURES:
+            raise ValueError(f"unknown `gain` {self.gain!r}; choose from {GAIN_MEASURES}")
 
 
 class HybridState(NamedTuple):
@@ -120,7 +139,7 @@ class HybridState(NamedTuple):
     Attributes:
         base: the low-level ``PlumeSearchState`` (holds the hidden source).
         decision: ``[A]`` int32, each agent's last decision (``-1`` before the first).
-        gain: ``[A]`` information gain of the last macro step (nats).
+        gain: ``[A]`` information gain of the last macro step (nats, the reward's measure).
         energy: ``[A]`` energy spent this episode.
         exposure: ``[A]`` exposure this episode.
         macro_step: macro steps taken (int32).
@@ -165,12 +184,14 @@ class HybridPlumeSearch(MultiAgentEnv):
 
     Observations (per agent, float32 ``[12]``), from the agent's view only: normalized
     posterior entropy ``h``, ``log10`` of the position-covariance trace (m^2), ESS / N, last
-    macro step's information gain (nats), energy and exposure spent this episode (the units
-    of :class:`HybridRewardConfig`), fraction of teammates in range now, time left (fraction
-    of the episode), and the previous decision one-hot (4).
+    macro step's information gain (nats, as the reward's ``gain`` counts it), energy and
+    exposure spent this episode (the units of :class:`HybridRewardConfig`), fraction of
+    teammates in range now, time left (fraction of the episode), and the previous decision
+    one-hot (4).
     Rewards: :class:`HybridRewardConfig` per agent. Infos (arrays ``[A]``): per macro step
-    ``information_gain`` (nats), ``estimate_error`` (m, end of the macro step), and
-    cumulative over the episode ``energy``, ``exposure``, ``messages``, ``distance`` (m),
+    ``information_gain`` (nats, the filter's sum whatever the reward counts),
+    ``estimate_error`` (m, end of the macro step), and cumulative over the episode
+    ``energy``, ``exposure``, ``messages``, ``distance`` (m),
     ``sensed``; ``steps`` (low-level steps taken).
     """
 
@@ -310,7 +331,10 @@ class HybridPlumeSearch(MultiAgentEnv):
 
         base, (gains, errors) = jax.lax.scan(body, state.base,
                                              jax.random.split(key, self.macro_steps))
-        gain = jnp.sum(gains, axis=0)
+        gain = filter_gain = jnp.sum(gains, axis=0)
+        if cfg.gain == "entropy":
+            h_prior, h_floor = self._entropy_bounds()
+            gain = (h - self._entropy(base)) * (h_prior - h_floor)
         distance = base.distance - before.distance
         sensed = (base.sensed - before.sensed).astype(gain.dtype)
         messages = (base.messages - before.messages).astype(gain.dtype)
@@ -326,7 +350,7 @@ class HybridPlumeSearch(MultiAgentEnv):
                   - s_cost * (cfg.energy * energy + cfg.exposure * exposure))
         new = HybridState(base, decisions, gain, state.energy + energy,
                           state.exposure + exposure, state.macro_step + 1)
-        infos = {"information_gain": gain, "estimate_error": error, "energy": new.energy,
+        infos = {"information_gain": filter_gain, "estimate_error": error, "energy": new.energy,
                  "exposure": new.exposure, "messages": base.messages.astype(gain.dtype),
                  "distance": base.distance, "sensed": base.sensed,
                  "steps": jnp.broadcast_to(base.step, gain.shape)}

@@ -37,9 +37,11 @@ def test_fixed_policies_and_episode_metrics():
     # Team-mean error 12, 6, 4 m over three steps: localized (< 5 m) at step 3.
     out = {"error": np.array([[12.0, 12.0], [6.0, 6.0], [3.0, 5.0]]),
            "decisions": np.array([[0, 2]]), "energy": np.array([1.0, 2.0]),
-           "exposure": np.array([0.5, 0.0]), "messages": np.array([4, 0])}
+           "exposure": np.array([0.5, 0.0]), "messages": np.array([4, 0]),
+           "reward": np.array([[1.0, 3.0], [-1.0, 0.0]])}
     m = episode_metrics(out)
     assert m["final_error"] == 4.0 and m["steps_to_localize"] == 3.0
+    assert m["return"] == 1.5  # team means 2.0 and -0.5 over the two decisions
     assert (m["energy"], m["exposure"], m["messages"]) == (3.0, 0.5, 4.0)
     assert m["decision_frequency"]["follow"] == 0.5
     with pytest.raises(ValueError, match="fixed policy"):
@@ -78,7 +80,7 @@ def test_train_then_evaluate_hybrid_on_the_command_line(tmp_path, capfd):
         assert set(res) == {"learned (masac)", *FIXED_POLICIES}
         for r in res.values():
             assert {"final_error", "steps_to_localize", "energy", "messages",
-                    "exposure"} <= set(r)
+                    "exposure", "return"} <= set(r)
         assert res["hold"]["messages"]["mean"] == 0.0
         assert res["heuristic+communicate"]["messages"]["mean"] > 0  # full radio reach
         cost = {name: r["energy"]["mean"] + r["exposure"]["mean"] for name, r in res.items()}

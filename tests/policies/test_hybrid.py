@@ -115,25 +115,39 @@ def test_macro_step_accounting_equals_the_sums_of_the_base_steps():
     assert trace["estimate_error"].shape == (5, 3)
 
 
-def test_reward_terms_against_a_hand_computation():
-    _, state = reset()
+H_PRIOR = 0.5 * np.sum(np.log(2 * np.pi * np.e * np.array([100 ** 2 / 12] * 2 + [1.0])))
+H_FLOOR = 0.5 * np.sum(np.log(2 * np.pi * np.e * np.array([1.0, 1.0, 0.05 ** 2])))
+
+
+def _normalized_entropy(filters):
+    # h from the belief covariance: the prior is uniform on the 100 m box with log-rate sd 1;
+    # the floor is 1 m (confident_sd) and 5 % of the log-rate sd.
+    covs = jax.vmap(lambda b: b.cov())(filters.belief)
+    return np.asarray(normalized_entropy(covs, H_PRIOR, H_FLOOR))
+
+
+@pytest.mark.parametrize("gain", ["filter", pytest.param("entropy", marks=pytest.mark.slow)])
+def test_reward_terms_against_a_hand_computation(gain):
+    env = ENV if gain == "filter" else make_env(reward=HybridRewardConfig(gain=gain))
+    macro = MACRO if gain == "filter" else jax.jit(lambda k, s, d: env.macro_step(k, s, d))
+    _, state = reset(env)
     decisions = jnp.array([COMMUNICATE, COMMUNICATE, FOLLOW])
-    new, reward, infos, _ = MACRO(jax.random.key(5), state, decisions)
-    cfg = ENV.reward
-    # h from the prior covariance: uniform on the 100 m box, log-rate sd 1; floor 1 m.
-    covs = jax.vmap(lambda b: b.cov())(state.base.filters.belief)
-    h_prior = 0.5 * np.sum(np.log(2 * np.pi * np.e * np.array([100 ** 2 / 12] * 2 + [1.0])))
-    h_floor = 0.5 * np.sum(np.log(2 * np.pi * np.e * np.array([1.0, 1.0, 0.05 ** 2])))
-    h = np.asarray(normalized_entropy(covs, h_prior, h_floor))
+    new, reward, infos, _ = macro(jax.random.key(5), state, decisions)
+    cfg = env.reward
+    h, h_new = _normalized_entropy(state.base.filters), _normalized_entropy(new.base.filters)
+    # "entropy": the drop of the clipped Gaussian entropy (nats); "filter": the filter's KLs.
+    measured = ((h - h_new) * (H_PRIOR - H_FLOOR) if gain == "entropy"
+                else np.asarray(infos["information_gain"]))
+    assert np.all(measured > 0.1)  # the first 5 readings inform every agent
+    np.testing.assert_allclose(new.gain, measured, rtol=1e-4, atol=1e-5)
     truth = np.array([30.0, 50.0])
     means = np.asarray(jax.vmap(lambda b: b.mean())(new.base.filters.belief))[:, :2]
     error = np.linalg.norm(means - truth, axis=-1)
-    expected = (h * cfg.information * np.asarray(infos["information_gain"])
-                - cfg.error * error
+    expected = (h * cfg.information * measured - cfg.error * error
                 - (1 - h) * (cfg.energy * np.asarray(infos["energy"])
                              + cfg.exposure * np.asarray(infos["exposure"])))
     np.testing.assert_allclose(infos["estimate_error"], error, rtol=1e-4)
-    np.testing.assert_allclose(reward, expected, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(reward, expected, rtol=1e-4, atol=1e-5)
 
 
 @pytest.mark.slow
@@ -176,6 +190,8 @@ def test_bad_input():
         HybridRewardConfig(transmit_energy=-1.0)
     with pytest.raises(ValueError, match="schedule"):
         HybridRewardConfig(schedule="linear")
+    with pytest.raises(ValueError, match="gain"):
+        HybridRewardConfig(gain="kl")
     env = HybridPlumeSearch(base, macro_steps=5)
     _, state = env.reset(jax.random.key(0))
     with pytest.raises(ValueError, match="decisions"):
