@@ -9,7 +9,8 @@ always ``HOLD``, random decisions — on the same ``HYBRID_EPISODES`` (default 2
 releases of the ``default`` and ``sparse`` scenarios. Writes ``hybrid_eval.{json,md,png}``
 and the learning curves under ``HYBRID_OUT`` (default ``benchmarks/out/hybrid``) and prints
 one JSON line: per scenario and policy the final error (m), steps to a 5 m estimate, energy,
-messages, exposure (means with 95 % intervals), plus the training cost per decision.
+messages, exposure and return (the learner's objective; means with 95 % intervals), plus
+the training cost per decision.
 """
 
 from __future__ import annotations

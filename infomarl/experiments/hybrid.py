@@ -215,8 +215,8 @@ def episode_metrics(out: dict) -> dict:
     """Team figures of one rollout: ``final_error`` (m, team mean at the end),
     ``steps_to_localize`` (first low-level step with team-mean error < 5 m, NaN if never),
     ``energy``, ``exposure``, ``messages`` (team sums), ``return`` (the learner's objective:
-    the team reward, the mean over agents, summed over the decisions, undiscounted; NaN
-    without ``reward``), decision frequencies."""
+    the team reward, the mean over agents, summed over the decisions, undiscounted),
+    decision frequencies."""
     err = np.asarray(out["error"]).mean(axis=1)
     below = np.nonzero(err < LOCALIZED_M)[0]
     dec = np.asarray(out["decisions"]).ravel()
@@ -224,8 +224,7 @@ def episode_metrics(out: dict) -> dict:
             "steps_to_localize": float(below[0] + 1) if below.size else np.nan,
             "energy": float(np.sum(out["energy"])), "exposure": float(np.sum(out["exposure"])),
             "messages": float(np.sum(out["messages"])),
-            "return": (float(np.asarray(out["reward"]).mean(axis=1).sum()) if "reward" in out
-                       else np.nan),
+            "return": float(np.asarray(out["reward"]).mean(axis=1).sum()),
             "decision_frequency": {d: float(np.mean(dec == i)) for i, d in enumerate(DECISIONS)}}
 
 
@@ -321,10 +320,9 @@ def markdown_table(results: dict) -> str:
                   "| policy | final error (m) | steps to 5 m | localized | energy | messages "
                   "| exposure | return |", "|---|---|---|---|---|---|---|---|"]
         for name, r in res.items():
-            ret = r.get("return", {"mean": None})
             lines.append(f"| {name} | {cell(r['final_error'])} | {cell(r['steps_to_localize'])}"
                          f" | {r['localized_fraction']:.0%} | {cell(r['energy'])} | "
-                         f"{cell(r['messages'])} | {cell(r['exposure'])} | {cell(ret)} |")
+                         f"{cell(r['messages'])} | {cell(r['exposure'])} | {cell(r['return'])} |")
         lines.append("")
     return "\n".join(lines)
 
