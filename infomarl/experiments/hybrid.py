@@ -26,18 +26,24 @@ from infomarl.policies.hybrid import (
     DECISIONS,
     FOLLOW,
     HOLD,
+    QUIET,
     HybridPlumeSearch,
     HybridRewardConfig,
 )
 from infomarl.tree import take
 
-__all__ = ["HybridTask", "ALGOS", "FIXED_POLICIES", "make_hybrid_env", "hybrid_learner_config",
-           "fixed_policy", "learned_policy", "LearnedPolicy", "rollout", "evaluate_policies",
-           "run_train_hybrid", "run_evaluate_hybrid", "markdown_table", "plot_hybrid_eval"]
+__all__ = ["HybridTask", "ALGOS", "FIXED_POLICIES", "STAGED_THRESHOLDS", "make_hybrid_env",
+           "hybrid_learner_config", "fixed_policy", "learned_policy", "LearnedPolicy",
+           "rollout", "evaluate_policies", "run_train_hybrid", "run_evaluate_hybrid",
+           "markdown_table", "plot_hybrid_eval"]
 
 ALGOS = ("vm3ac", "masac")
 #: The fixed high-level policies the learner is compared with.
-FIXED_POLICIES = ("heuristic+communicate", "heuristic alone", "hold", "random")
+FIXED_POLICIES = ("heuristic+communicate", "heuristic alone", "staged heuristic", "hold",
+                  "random")
+#: The ``"staged heuristic"``'s normalized-entropy thresholds: ``COMMUNICATE`` while
+#: ``h > talk``, then ``FOLLOW``, then ``QUIET`` once ``h < quiet``.
+STAGED_THRESHOLDS = {"talk": 0.9, "quiet": 0.1}
 LOCALIZED_M = 5.0
 
 
@@ -113,18 +119,23 @@ def hybrid_learner_config(algo: str, env: HybridPlumeSearch, total_steps: int,
 
 
 # -- high-level policies ----------------------------------------------------------------------
-_CONSTANT = {"heuristic+communicate": COMMUNICATE, "heuristic alone": FOLLOW, "hold": HOLD}
+_CONSTANT = {"heuristic+communicate": COMMUNICATE, "heuristic alone": FOLLOW, "hold": HOLD,
+             "random": -1, "staged heuristic": -2}
 
 
 def _fixed_decide(code):
     """The fixed policy ``FIXED_POLICIES[code]``; ``code`` may be traced, so every fixed
     policy shares one compiled rollout."""
-    table = jnp.asarray([_CONSTANT.get(p, -1) for p in FIXED_POLICIES], jnp.int32)
+    table = jnp.asarray([_CONSTANT[p] for p in FIXED_POLICIES], jnp.int32)
 
     def decide(key, obs):
         rnd = jax.random.randint(key, (obs.shape[0],), 0, len(DECISIONS)).astype(jnp.int32)
         const = jnp.full((obs.shape[0],), table[code], jnp.int32)
-        return jnp.where(table[code] < 0, rnd, const)
+        h = obs[:, 0]  # the agent's normalized posterior entropy (HybridPlumeSearch.get_obs)
+        staged = jnp.where(h > STAGED_THRESHOLDS["talk"], COMMUNICATE,
+                           jnp.where(h > STAGED_THRESHOLDS["quiet"], FOLLOW, QUIET))
+        return jnp.where(table[code] == -1, rnd,
+                         jnp.where(table[code] == -2, staged, const)).astype(jnp.int32)
 
     return decide
 
@@ -132,7 +143,10 @@ def _fixed_decide(code):
 def fixed_policy(name: str):
     """``decide(key, obs[A, D]) -> decisions[A]`` of a fixed high-level policy:
     ``"heuristic+communicate"`` (always ``COMMUNICATE``: the pure heuristic with sharing),
-    ``"heuristic alone"`` (always ``FOLLOW``), ``"hold"`` or ``"random"`` decisions."""
+    ``"heuristic alone"`` (always ``FOLLOW``), ``"staged heuristic"`` (a hand rule on the
+    agent's normalized posterior entropy ``h``, the first observation: ``COMMUNICATE`` while
+    ``h > 0.9``, ``FOLLOW``, then ``QUIET`` once ``h < 0.1``; see
+    :data:`STAGED_THRESHOLDS`), ``"hold"`` or ``"random"`` decisions."""
     if name not in FIXED_POLICIES:
         raise ValueError(f"unknown fixed policy {name!r}; choose from {FIXED_POLICIES}")
     return _fixed_decide(FIXED_POLICIES.index(name))

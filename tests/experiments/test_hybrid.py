@@ -18,7 +18,7 @@ from infomarl.experiments.hybrid import (
     learned_policy,
     make_hybrid_env,
 )
-from infomarl.policies.hybrid import COMMUNICATE, FOLLOW, HOLD
+from infomarl.policies.hybrid import COMMUNICATE, FOLLOW, HOLD, QUIET
 
 TINY_TASK = {"num_agents": 2, "num_particles": 32, "max_steps": 10, "macro_steps": 5}
 
@@ -31,6 +31,10 @@ def test_fixed_policies_and_episode_metrics():
     np.testing.assert_array_equal(decide["heuristic alone"](jax.random.key(0), obs),
                                   [FOLLOW] * 3)
     np.testing.assert_array_equal(decide["hold"](jax.random.key(0), obs), [HOLD] * 3)
+    # The staged rule reads h, the first observation: talk while uninformed, quiet when sure.
+    staged = obs.at[:, 0].set(jnp.array([0.95, 0.5, 0.05]))
+    np.testing.assert_array_equal(decide["staged heuristic"](jax.random.key(0), staged),
+                                  [COMMUNICATE, FOLLOW, QUIET])
     draws = jax.vmap(lambda k: decide["random"](k, obs))(jax.random.split(jax.random.key(1),
                                                                            400))
     assert set(np.unique(draws).tolist()) == {0, 1, 2, 3}
