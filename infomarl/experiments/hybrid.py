@@ -11,6 +11,7 @@ import json
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from types import MappingProxyType
 
 import equinox as eqx
 import jax
@@ -43,7 +44,7 @@ FIXED_POLICIES = ("heuristic+communicate", "heuristic alone", "staged heuristic"
                   "random")
 #: The ``"staged heuristic"``'s normalized-entropy thresholds: ``COMMUNICATE`` while
 #: ``h > talk``, then ``FOLLOW``, then ``QUIET`` once ``h < quiet``.
-STAGED_THRESHOLDS = {"talk": 0.9, "quiet": 0.1}
+STAGED_THRESHOLDS = MappingProxyType({"talk": 0.9, "quiet": 0.1})  # read-only
 LOCALIZED_M = 5.0
 
 
