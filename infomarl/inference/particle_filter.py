@@ -5,7 +5,8 @@ falls below ``ess_threshold * N`` the particles are resampled and then *moved* b
 steps that leave the posterior given the whole measurement log invariant (Gilks & Berzuini
 2001), so static parameters do not collapse onto a few values. Moves run in an unconstrained
 space (logit of the position within the prior box, ``log_rate`` as is) with a random-walk
-Metropolis proposal scaled by the particle covariance (default) or HMC, both from blackjax.
+Metropolis proposal scaled by the particle covariance (default; one batched step for all
+particles) or blackjax's HMC.
 
 The structure follows blackjax: :func:`init`; :func:`build_kernel` taking one frozen
 :class:`FilterOptions` and returning the pure kernels ``FilterKernel(step, team_step)``
@@ -52,6 +53,7 @@ __all__ = [
     "run",
     "to_unconstrained",
     "prefix_buckets",
+    "FINE_BUCKETS_FROM",
     "move_batch_sizes",
     "from_unconstrained",
     "MOVE_METHODS",
@@ -173,14 +175,26 @@ def from_unconstrained(z: ArrayLike, prior: SourcePrior) -> tuple[SourceParams, 
 
 
 def prefix_buckets(capacity: int) -> tuple[int, ...]:
-    """Static prefix lengths the MCMC target may sum the log over: ``C/16, C/8, ..., C``.
+    """Static prefix lengths the MCMC target may sum the log over: ``C/16, C/8, C/4, C/2, C``,
+    and for logs of ``FINE_BUCKETS_FROM`` slots or more also ``3C/8, 5C/8, 3C/4, 7C/8``
+    (rounded up to multiples of 8).
 
     Measurements fill a log from slot 0, so until it wraps only a prefix is in use; the
     rejuvenation target sums the smallest bucket that covers it (a ``lax.switch``), so a
-    move costs what the log holds, not its capacity.
+    move costs what the log holds, not its capacity. Each bucket is one more branch to
+    compile (about 0.3 s per kernel here), so small logs keep the five powers of two, whose
+    waste is at most 2x; the eighths cap the waste above ``C/4`` at 1.5x (1.1-1.2x on the
+    moves of a 300-measurement run, against 1.1-1.8x with powers of two only).
     """
-    sizes = {min(capacity, max(8, -(-capacity // d // 8) * 8)) for d in (16, 8, 4, 2)}
+    fractions = ((1, 16), (1, 8), (1, 4), (1, 2))
+    if capacity >= FINE_BUCKETS_FROM:
+        fractions += ((3, 8), (5, 8), (3, 4), (7, 8))
+    sizes = {min(capacity, max(8, -(-capacity * m // d // 8) * 8)) for m, d in fractions}
     return tuple(sorted(sizes | {capacity}))
+
+
+#: Log capacity from which :func:`prefix_buckets` adds the eighths above ``C/4``.
+FINE_BUCKETS_FROM = 256
 
 
 def move_batch_sizes(num_filters: int) -> tuple[int, ...]:
@@ -418,23 +432,72 @@ def init(key: PRNGKey, scenario: Scenario, num_particles: int, capacity: int) ->
                        jnp.zeros((), dtype), jnp.zeros((), jnp.int32))
 
 
+class _ChainsState(NamedTuple):
+    """Every chain of a batched random walk: positions ``[n, d]`` and log densities ``[n]``."""
+
+    position: Array
+    logdensity: Array
+
+
+def _random_walk_chains(logdensity: Callable, scale_tril: Array):
+    """Random-walk Metropolis over all chains at once: ``(init, step)`` on ``_ChainsState``.
+
+    The same transition as blackjax's additive random walk with a ``N(0, L L^T)`` proposal
+    (``L = scale_tril``), but batched: one normal draw ``[n, d]`` and one uniform draw ``[n]``
+    per step for every chain, where ``vmap`` over blackjax's kernel splits a key and draws
+    twice per chain. On 10^4 chains over a 150-measurement log that is 1.17x the likelihood
+    passes it needs per step against 1.4x (measured here). ``step`` returns the new state
+    and each chain's acceptance probability ``min(1, p(z') / p(z))`` (0 where non-finite).
+    """
+    batched = jax.vmap(logdensity)
+
+    def init(z):
+        return _ChainsState(z, batched(z))
+
+    def step(key, state):
+        key_noise, key_accept = jax.random.split(key)
+        z, lp = state
+        proposal = z + jax.random.normal(key_noise, z.shape, z.dtype) @ scale_tril.T
+        lp_new = batched(proposal)
+        log_ratio = jnp.where(jnp.isnan(lp_new), -jnp.inf, lp_new - lp)
+        log_u = jnp.log(jax.random.uniform(key_accept, lp.shape, lp.dtype))
+        accept = log_u < log_ratio
+        state = _ChainsState(jnp.where(accept[:, None], proposal, z),
+                             jnp.where(accept, lp_new, lp))
+        return state, jnp.exp(jnp.minimum(log_ratio, 0.0))
+
+    return init, step
+
+
+def _blackjax_chains(init_one: Callable, step_one: Callable):
+    """``(init, step)`` over all chains from a blackjax kernel, ``vmap``-ed (a key per chain)."""
+
+    def step(key, states):
+        states, info = jax.vmap(step_one)(jax.random.split(key, states.position.shape[0]),
+                                          states)
+        return states, info.acceptance_rate
+
+    return jax.vmap(init_one), step
+
+
 def _run_chains(key, z, init_fn, step_fn, steps: tuple[int, int], whiten, tolerance):
     """MCMC transitions from each row of ``z`` (all chains in one batched step).
 
-    Runs ``steps[0]`` transitions, then (if ``steps[1] > steps[0]``) more while the mean
-    squared whitened jump ``mean_i |whiten @ (z_i - z0_i)|^2`` grows by more than
-    ``tolerance`` per step, up to ``steps[1]``. Returns ``(positions, mean acceptance,
-    number of steps)``.
+    ``init_fn(z) -> states`` and ``step_fn(key, states) -> (states, acceptance[n])`` act on
+    every chain at once (``states.position`` is ``[n, d]``). Runs ``steps[0]`` transitions,
+    then (if ``steps[1] > steps[0]``) more while the mean squared whitened jump ``mean_i
+    |whiten @ (z_i - z0_i)|^2`` grows by more than ``tolerance`` per step, up to
+    ``steps[1]``. Returns ``(positions, mean acceptance, number of steps)``.
     """
     lo, hi = steps
-    n, dtype = z.shape[0], z.dtype
-    states = jax.vmap(init_fn)(z)
+    dtype = z.dtype
+    states = init_fn(z)
 
     def body(carry):
         key, states, count, acc_sum, msd, _ = carry
         key, key_step = jax.random.split(key)
-        states, info = jax.vmap(step_fn)(jax.random.split(key_step, n), states)
-        acc = jnp.where(jnp.isfinite(info.acceptance_rate), info.acceptance_rate, 0.0)
+        states, acc = step_fn(key_step, states)
+        acc = jnp.where(jnp.isfinite(acc), acc, 0.0)
         new_msd = msd
         if hi > lo:
             jump = (states.position - z) @ whiten.T
@@ -570,18 +633,14 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
         logdensity = partial(_log_target, scenario=scenario, log=log, log_temper=temper,
                              bucket=bucket, factor_fn=factor_fn, factor_coeffs=coeffs)
         if move == "rwmh":
-            kernel = blackjax.mcmc.random_walk.build_additive_step()
-            proposal = blackjax.mcmc.random_walk.normal(s * chol)
-            z, acc, count = _run_chains(
-                key_move, z, lambda p: blackjax.mcmc.random_walk.init(p, logdensity),
-                lambda k, st: kernel(k, st, logdensity, proposal), steps, whiten,
-                opts.jump_tolerance)
+            init_fn, step_fn = _random_walk_chains(logdensity, s * chol)
         else:
             kernel = blackjax.mcmc.hmc.build_kernel()
-            z, acc, count = _run_chains(
-                key_move, z, lambda p: blackjax.mcmc.hmc.init(p, logdensity),
-                lambda k, st: kernel(k, st, logdensity, s, cov, num_integration_steps),
-                steps, whiten, opts.jump_tolerance)
+            init_fn, step_fn = _blackjax_chains(
+                lambda p: blackjax.mcmc.hmc.init(p, logdensity),
+                lambda k, st: kernel(k, st, logdensity, s, cov, num_integration_steps))
+        z, acc, count = _run_chains(key_move, z, init_fn, step_fn, steps, whiten,
+                                    opts.jump_tolerance)
         # A non-finite proposal geometry (overflowing covariance) must not leak NaN particles:
         # such chains stay where resampling put them.
         z = jnp.where(jnp.all(jnp.isfinite(z), -1, keepdims=True), z, z0)

@@ -312,6 +312,22 @@ def test_unconstrained_roundtrip():
     np.testing.assert_allclose(back.stack(), p.stack(), rtol=1e-4, atol=1e-3)
 
 
+@pytest.mark.parametrize("capacity", [1, 7, 8, 40, 64, 255, 256, 300, 1500])
+def test_prefix_buckets_cover_every_log_size_with_bounded_waste(capacity):
+    buckets = pf.prefix_buckets(capacity)
+    assert list(buckets) == sorted(set(buckets)) and buckets[-1] == capacity
+    for size in range(1, capacity + 1):
+        covering = [b for b in buckets if b >= size]
+        assert covering, size
+        chosen = covering[0]
+        # Below C/16 the smallest bucket is the floor; above it the powers of two waste at
+        # most 2x, the eighths of large logs at most 1.5x (plus the rounding to 8 slots).
+        if size > buckets[0]:
+            limit = 1.5 if capacity >= pf.FINE_BUCKETS_FROM and size > capacity // 4 else 2.0
+            assert chosen <= limit * size + 8, (size, chosen)
+    assert (len(buckets) == 9) == (capacity >= pf.FINE_BUCKETS_FROM)
+
+
 @pytest.mark.slow
 def test_filter_options_are_the_one_way_options_travel():
     scenario = linear_scenario(sigma=0.1)
