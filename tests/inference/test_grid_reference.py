@@ -61,22 +61,26 @@ def test_nuts_and_filter_match_the_exact_grid_posterior():
     # draws of its own filter run). Measured over 14 keys (chains started from the 16 000-
     # particle filter above): 0.03-0.25 % divergent in 13 of them (means within 0.08 sd, sds
     # within 9 %); in one a chain got stuck in the funnel next to the edge (4.5 % divergent,
-    # R-hat 1.25), which its diagnostics flag. So: two keys; every run that stays under 1 %
-    # divergent must match the grid, and at least one of the two must.
-    fractions = []
-    for k in (2, 3):
+    # R-hat 1.25), which its diagnostics flag. Later, over keys 2-21 of this test's own call,
+    # under both of XLA's CPU emitters: 24 of 34 runs passed their diagnostics (<= 1 %
+    # divergent, every split-R-hat <= 1.01) and all 24 matched the grid at the tolerances
+    # below; the flagged ones include a log_rate sd 25 % too wide at R-hat 1.04. So: the
+    # contract is "a run whose diagnostics pass can be trusted"; three keys, every passing run
+    # must match the grid, and at least one of the three must pass.
+    passed = []
+    for k in (2, 3, 4):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", mcmc.NutsDiagnosticsWarning)
             result = mcmc.nuts(jax.random.key(k), scenario, xy, y)
         d = result.diagnostics
-        fractions.append(d.divergent_fraction)
-        if d.divergent_fraction >= 0.01:
+        passed.append(d.ok)
+        if not d.ok:
             continue
         ess = np.array([d.ess[n] for n in ("x", "y", "log_rate")])
         # Tolerances from NUTS's own ESS: s.e.(mean) = sd / sqrt(ESS), s.e.(sd)/sd ~
-        # 1 / sqrt(2 ESS); 4 s.e. each (ESS ~350-580 here: about 0.2 sd and 14 %).
+        # 1 / sqrt(2 ESS); 4 s.e. each (ESS ~350-700 here: about 0.2 sd and 14 %).
         z = (np.asarray(result.belief.mean()) - mean) / sd
         np.testing.assert_array_less(np.abs(z), 4 / np.sqrt(ess))
         ratio = np.asarray(result.belief.std()) / sd
         np.testing.assert_array_less(np.abs(ratio - 1), 4 / np.sqrt(2 * ess))
-    assert min(fractions) < 0.01, fractions
+    assert any(passed), passed
