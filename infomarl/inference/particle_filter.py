@@ -459,7 +459,8 @@ def _random_walk_chains(logdensity: Callable, scale_tril: Array):
         z, lp = state
         proposal = z + jax.random.normal(key_noise, z.shape, z.dtype) @ scale_tril.T
         lp_new = batched(proposal)
-        log_ratio = jnp.where(jnp.isnan(lp_new), -jnp.inf, lp_new - lp)
+        log_ratio = lp_new - lp  # NaN only where both are -inf: never accepted
+        log_ratio = jnp.where(jnp.isnan(log_ratio), -jnp.inf, log_ratio)
         log_u = jnp.log(jax.random.uniform(key_accept, lp.shape, lp.dtype))
         accept = log_u < log_ratio
         state = _ChainsState(jnp.where(accept[:, None], proposal, z),
