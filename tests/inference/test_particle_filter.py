@@ -317,9 +317,7 @@ def test_prefix_buckets_cover_every_log_size_with_bounded_waste(capacity):
     buckets = pf.prefix_buckets(capacity)
     assert list(buckets) == sorted(set(buckets)) and buckets[-1] == capacity
     for size in range(1, capacity + 1):
-        covering = [b for b in buckets if b >= size]
-        assert covering, size
-        chosen = covering[0]
+        chosen = next(b for b in buckets if b >= size)  # exists: the last bucket is C
         # Below C/16 the smallest bucket is the floor; above it the powers of two waste at
         # most 2x, the eighths of large logs at most 1.5x (plus the rounding to 8 slots).
         if size > buckets[0]:
