@@ -208,6 +208,51 @@ def test_actor_loss_continuous_marginal_by_hand(cont):
 
 
 @pytest.mark.parametrize("discrete", [True, False])
+def test_shared_mixture_with_own_latent_first_is_the_per_transition_mixture(disc, cont,
+                                                                           discrete):
+    """The learner's form of the mixture (``own=True``: ``K`` latents shared by the batch,
+    each transition's own ``z`` as the first component) gives the loss and the actors'
+    gradient of the per-transition mixture ``[z_b, shared]`` (checked by hand above), for
+    both action kinds. Both sides are float32 sums of the same terms in another order, hence
+    the 1e-5 relative tolerance."""
+    _, params = disc if discrete else cont
+    b, k = 3, 2
+    z_size = LATENTS if discrete else 2
+    obs = jax.random.normal(jax.random.key(4), (b, N, 1))
+    state = obs.reshape(b, -1)
+    z = jax.random.normal(jax.random.key(5), (b, z_size))  # Gaussian latents, also for disc
+    shared = jax.random.normal(jax.random.key(6), (k, z_size))
+    per_transition = jnp.concatenate([z[:, None], jnp.broadcast_to(shared, (b, k, z_size))],
+                                     axis=1)
+    lw = jnp.full(k + 1, -math.log(k + 1))
+    kw = dict(alpha=0.3, beta=0.7, bound="marginal", use_mi=True)
+    if discrete:
+        loss_fn, last = L.actor_loss_discrete, (jnp.array([[0, 2], [1, 1], [2, 0]]), None)
+    else:
+        loss_fn, last = L.actor_loss_continuous, (jax.random.normal(jax.random.key(7),
+                                                                    (b, N, 2)),)
+
+    def loss(policy, zs, log_w, own):
+        return loss_fn(policy, params.critics, params.qnets, obs, state, z, zs, log_w, *last,
+                       **kw, own=own)
+
+    full, g_full = jax.value_and_grad(loss)(params.policy, per_transition,
+                                            jnp.broadcast_to(lw, (b, k + 1)), False)
+    own, g_own = jax.value_and_grad(loss)(params.policy, shared, lw, True)
+    assert np.isclose(own, full, rtol=1e-5)
+    for a, e in zip(jax.tree.leaves(g_own), jax.tree.leaves(g_full), strict=True):
+        np.testing.assert_allclose(a, e, rtol=1e-4, atol=1e-6)
+    # The per-agent entropies of the bound agree as well.
+    smp = vm3ac.sample_from_noise(params.policy, obs[0], z[0],
+                                  jnp.array([0.3, 0.8]) if discrete else last[0][0])
+    h_own = L.policy_entropies(params.policy, obs[0], z[0], shared, lw, smp, "marginal",
+                               own=True)
+    h_full = L.policy_entropies(params.policy, obs[0], z[0], per_transition[0], lw, smp,
+                                "marginal")
+    np.testing.assert_allclose(h_own, h_full, rtol=1e-5)
+
+
+@pytest.mark.parametrize("discrete", [True, False])
 def test_reward_weight_zero_leaves_the_critic_out(disc, cont, discrete):
     """``reward_weight = 0`` (the MI warm-up) is the loss with the critics zeroed, for both
     action kinds; 1 is the default."""

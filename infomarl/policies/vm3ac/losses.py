@@ -89,9 +89,26 @@ def mixture_probs(policy: Policy, obs: Array, zs: Array, mask: Array | None, *,
     return jax.nn.softmax(policy.dists_from_features(feats, zs, mask))
 
 
+def _marginal_probs(policy: Policy, feats: Array, own_probs: Array | None, zs: Array,
+                    log_w: Array, mask: Array | None) -> Array:
+    """``sum_m w_m pi^j(. | o^j, z_m)``: ``[N, n]``; with ``own_probs`` (the policies at the
+    sample's own latent, ``[N, n]``) as the mixture's first component (``log_w`` then has one
+    entry more than ``zs``)."""
+    w = jnp.exp(log_w)
+    probs = jax.nn.softmax(policy.dists_from_features(feats, zs, mask))  # [M, N, n]
+    if own_probs is None:
+        return jnp.einsum("m,mnk->nk", w, probs)
+    return w[0] * own_probs + jnp.einsum("m,mnk->nk", w[1:], probs)
+
+
+def _in_axes(zs: Array, log_w: Array) -> tuple[int | None, int | None]:
+    """vmap axes of a batch's mixture: per transition (``[B, M, Z]``, ``[B, M]``) or shared."""
+    return (0 if zs.ndim == 3 else None), (0 if log_w.ndim == 2 else None)
+
+
 def policy_entropies(policy: Policy, obs: Array, z: Array, zs: Array, log_w: Array,
                      sample: Sample, bound: str, mask: Array | None = None, *,
-                     features: Array | None = None) -> Array:
+                     features: Array | None = None, own: bool = False) -> Array:
     """``H_j`` of the bound, per agent ``[N]`` (see the module docstring).
 
     Args:
@@ -100,7 +117,12 @@ def policy_entropies(policy: Policy, obs: Array, z: Array, zs: Array, log_w: Arr
         sample: the joint action drawn under ``z`` (continuous estimates use its ``u``);
         bound: ``"paper"`` or ``"marginal"``;
         features: ``policy.features(obs) [N, F]`` if already computed (shared with the
-            sample's own draw), else ``None``.
+            sample's own draw), else ``None``;
+        own: the mixture's first component is ``z`` itself and ``zs`` holds the others
+            (``log_w`` is then ``[M + 1]``): ``zs`` can be shared by a batch whose
+            transitions have latents of their own, which keeps the mixture's heads one
+            matrix product once batched (the own component's density is the sample's
+            ``logp_mi``, already computed).
     """
     if not policy.discrete and bound == "paper":
         return -sample.logp_mi
@@ -108,11 +130,14 @@ def policy_entropies(policy: Policy, obs: Array, z: Array, zs: Array, log_w: Arr
     if policy.discrete:
         if bound == "paper":
             return entropy(policy.dist_from_features(feats, z, mask))
-        p = jnp.einsum("m,mnk->nk", jnp.exp(log_w),
-                       mixture_probs(policy, obs, zs, mask, features=feats))
-        return -jnp.sum(_xlogx(p), axis=-1)
+        own_probs = (jax.nn.softmax(policy.dist_from_features(feats, z, mask)) if own
+                     else None)
+        return -jnp.sum(_xlogx(_marginal_probs(policy, feats, own_probs, zs, log_w, mask)),
+                        axis=-1)
     mean, log_std = policy.dists_from_features(feats, zs)  # [M, N, d]
     lp = gaussian_logpdf(sample.pre[None], mean, log_std)  # [M, N]
+    if own:
+        lp = jnp.concatenate([sample.logp_mi[None], lp])
     return -jax.scipy.special.logsumexp(lp + log_w[:, None], axis=0)
 
 
@@ -180,7 +205,7 @@ def _log_q_at_own_options(qnets: VariationalQ, state: Array, onehot: Array,
 def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, obs: Array,
                         state: Array, z: Array, zs: Array, log_w: Array, index: Array,
                         mask: Array | None, *, alpha, beta: float, bound: str,
-                        use_mi: bool, reward_weight=1.0) -> Array:
+                        use_mi: bool, reward_weight=1.0, own: bool = False) -> Array:
     """Discrete actor loss with the exact expectation over each agent's own action.
 
     For agent ``j`` with the others' sampled options ``a^{-j}`` held fixed, and ``c`` its own
@@ -197,9 +222,12 @@ def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, ob
 
     Args:
         obs: ``[B, N, obs_dim]``; state: ``[B, state_dim]``; z: ``[B, z_size]``;
-        zs, log_w: mixture latents ``[B, M, z_size]`` and log weights ``[B, M]``;
+        zs, log_w: mixture latents ``[B, M, z_size]`` and log weights ``[B, M]``, or
+            ``[M, z_size]`` and ``[M]`` shared by the batch;
         index: ``[B, N]`` sampled options of the current policies (constants);
-        mask: ``[B, N, n]`` available actions or ``None``.
+        mask: ``[B, N, n]`` available actions or ``None``;
+        own: each transition's ``z`` is the mixture's first component and ``zs`` holds the
+            others (see :func:`policy_entropies`).
     """
     def one(o, s, zz, zm, lw, idx, m):
         feats = policy.features(o)  # once, for the sample's latent and every mixture latent
@@ -216,38 +244,42 @@ def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, ob
             if bound == "paper":
                 value = value - beta * logp
             else:
-                p = jnp.einsum("m,mnk->nk", jnp.exp(lw),
-                               mixture_probs(policy, o, zm, m, features=feats))
+                p = _marginal_probs(policy, feats, jnp.exp(logp) if own else None, zm, lw, m)
                 extra = -beta * jnp.sum(-_xlogx(p))
         return -jnp.sum(jnp.exp(logp) * value) + extra
 
     if mask is None:
         mask = jnp.ones(index.shape + (policy.actors.action_dim,), bool)
-    return jnp.mean(jax.vmap(one)(obs, state, z, zs, log_w, index, mask))
+    zs_axis, lw_axis = _in_axes(zs, log_w)
+    return jnp.mean(jax.vmap(one, in_axes=(0, 0, 0, zs_axis, lw_axis, 0, 0))(
+        obs, state, z, zs, log_w, index, mask))
 
 
 def actor_loss_continuous(policy: Policy, critics: Critic, qnets: VariationalQ, obs: Array,
                           state: Array, z: Array, zs: Array, log_w: Array, noise: Array, *,
                           alpha, beta: float, bound: str, use_mi: bool,
-                          reward_weight=1.0) -> Array:
+                          reward_weight=1.0, own: bool = False) -> Array:
     """Reparameterized actor loss ``-mean_b [w min_k Q_k(s, a) - alpha sum_j log pi^j +
     beta sum_j (H_j + log q^j(u^j | a^{-j}, s))]``, all agents' actions drawn jointly under
     one ``z`` per transition; ``w = reward_weight`` (0 during the reward-free MI warm-up).
 
     Args:
         obs: ``[B, N, obs_dim]``; state: ``[B, state_dim]``; z: ``[B, z_size]``;
-        zs, log_w: mixture latents ``[B, M, z_size]`` and log weights ``[B, M]``;
-        noise: ``[B, N, d]`` standard normal draws.
+        zs, log_w: mixture latents ``[B, M, z_size]`` and log weights ``[B, M]``, or
+            ``[M, z_size]`` and ``[M]`` shared by the batch;
+        noise: ``[B, N, d]`` standard normal draws;
+        own: each transition's ``z`` is the mixture's first component and ``zs`` holds the
+            others (see :func:`policy_entropies`).
     """
     return actor_objective_continuous(policy, critics, qnets, obs, state, z, zs, log_w, noise,
                                       alpha=alpha, beta=beta, bound=bound, use_mi=use_mi,
-                                      reward_weight=reward_weight)[0]
+                                      reward_weight=reward_weight, own=own)[0]
 
 
 def actor_objective_continuous(policy: Policy, critics: Critic, qnets: VariationalQ,
                                obs: Array, state: Array, z: Array, zs: Array, log_w: Array,
                                noise: Array, *, alpha, beta: float, bound: str, use_mi: bool,
-                               reward_weight=1.0) -> tuple[Array, Sample]:
+                               reward_weight=1.0, own: bool = False) -> tuple[Array, Sample]:
     """:func:`actor_loss_continuous` and the joint actions it drew: ``(loss, sample)`` with
     ``sample`` a :class:`~infomarl.policies.vm3ac.policy.Sample` of leading axis ``B`` (for
     ``jax.value_and_grad(..., has_aux=True)``: the learner reads the entropy estimate
@@ -258,11 +290,13 @@ def actor_objective_continuous(policy: Policy, critics: Critic, qnets: Variation
         value = (reward_weight * jnp.min(q_values(critics, s, smp.enc))
                  - alpha * jnp.sum(smp.logp))
         if use_mi:
-            h = policy_entropies(policy, o, zz, zm, lw, smp, bound, features=feats)
+            h = policy_entropies(policy, o, zz, zm, lw, smp, bound, features=feats, own=own)
             value = value + beta * jnp.sum(mi_bound_terms(h, log_q(qnets, s, smp, False)))
         return -value, smp
 
-    values, samples = jax.vmap(one)(obs, state, z, zs, log_w, noise)
+    zs_axis, lw_axis = _in_axes(zs, log_w)
+    values, samples = jax.vmap(one, in_axes=(0, 0, 0, zs_axis, lw_axis, 0))(
+        obs, state, z, zs, log_w, noise)
     return jnp.mean(values), samples
 
 

@@ -196,26 +196,31 @@ class _Updater:
                                else float(config.target_entropy))
 
     # -- latents --------------------------------------------------------------------------
+    @property
+    def own_first(self) -> bool:
+        """The mixture's first component is each transition's own ``z`` (Gaussian latents):
+        the shared latents of :meth:`latents` are the others."""
+        return self.config.latent == "gaussian" and self.config.z_size > 0
+
     def latents(self, key: PRNGKey, b: int):
         """``z [B, Z]`` from the prior, one per transition, and the marginal's mixture
-        ``(zs [B, M, Z], lw [B, M])``.
+        ``(zs [M, Z], lw [M'])`` shared by the batch.
 
-        Each transition's mixture holds its own ``z`` and, for a Gaussian latent, ``K =
-        mixture_size`` prior draws shared by the batch: each transition's estimate of its
-        marginal policy is distributed as with draws of its own (only the estimates of
-        different transitions become correlated), and an update draws ``B Z + K Z`` normals
-        instead of ``B (K + 1) Z`` (at the MPE preset the per-transition draws were about a
-        tenth of a VM3-AC update on a CPU)."""
+        For a Gaussian latent each transition's mixture is its own ``z`` followed by ``K =
+        mixture_size`` prior draws shared by the batch (``zs`` holds the ``K`` draws, ``lw``
+        the ``K + 1`` weights, :attr:`own_first`): each transition's estimate of its marginal
+        policy is distributed as with draws of its own (only the estimates of different
+        transitions become correlated), an update draws ``B Z + K Z`` normals instead of
+        ``B (K + 1) Z``, and the mixture's heads stay one matrix product over the batch
+        instead of ``B N`` small ones (at the MPE preset a batched mixture was about a fifth of
+        a VM3-AC update on a CPU). A categorical latent's mixture is its every value."""
         c = self.config
         key_z, key_m = jax.random.split(key)
         z = jax.vmap(lambda k: draw_latent(k, c.latent, c.z_size))(jax.random.split(key_z, b))
         zs, lw = mixture_latents(key_m, z[0], c.latent, c.z_size, c.mixture_size)  # [M, Z]
-        if c.latent == "gaussian" and c.z_size:  # row 0 is z[0]: every row gets its own z
-            zs = jnp.concatenate([z[:, None], jnp.broadcast_to(zs[1:], (b,) + zs[1:].shape)],
-                                 axis=1)
-        else:  # a categorical latent's every value, or no latent (zs = z, empty)
-            zs = jnp.broadcast_to(zs, (b,) + zs.shape)
-        return z, zs, jnp.broadcast_to(lw, (b,) + lw.shape)
+        if self.own_first:  # row 0 is z[0]: every transition puts its own z there
+            zs = zs[1:]
+        return z, zs, lw
 
     def masks(self, batch: dict, prefix: str):
         return batch.get(prefix + "mask") if self.spec.action_masks else None
@@ -238,7 +243,8 @@ class _Updater:
             obs, z, self.noise(key, obs.shape[0]), mask, features)
 
     def bound(self, policy, qnets, obs, states, z, zs, lw, smp, mask, features=None):
-        """``[B, N]`` per-agent bound terms of joint samples ``smp`` (``features`` as in
+        """``[B, N]`` per-agent bound terms of joint samples ``smp`` drawn under ``z [B, Z]``,
+        with the mixture ``(zs, lw)`` of :meth:`latents` (``features`` as in
         :meth:`sample_batch`)."""
         bound, discrete = self.config.mi_bound, self.spec.discrete
         if mask is None:
@@ -246,12 +252,12 @@ class _Updater:
         if features is None:
             features = jax.vmap(policy.features)(obs)
 
-        def one(o, s, zz, zm, w, sm, m, f):
-            h = L.policy_entropies(policy, o, zz, zm, w, sm, bound, m if discrete else None,
-                                   features=f)
+        def one(o, s, zz, sm, m, f):
+            h = L.policy_entropies(policy, o, zz, zs, lw, sm, bound, m if discrete else None,
+                                   features=f, own=self.own_first)
             return L.mi_bound_terms(h, L.log_q(qnets, s, sm, discrete))
 
-        return jax.vmap(one)(obs, states, z, zs, lw, smp, mask, features)
+        return jax.vmap(one)(obs, states, z, smp, mask, features)
 
     # -- the steps ------------------------------------------------------------------------
     def critic_step(self, key, params: Params, opt_state, batch: dict, beta):
@@ -294,7 +300,7 @@ class _Updater:
         key_z, key_a = jax.random.split(key)
         z, zs, lw = self.latents(key_z, b)
         kw = dict(alpha=alpha, beta=beta, bound=c.mi_bound, use_mi=c.use_mi,
-                  reward_weight=reward_weight)
+                  reward_weight=reward_weight, own=self.own_first)
         if spec.discrete:
             cur = self.sample_batch(key_a, params.policy, obs, z, mask)
             loss, grads = jax.value_and_grad(L.actor_loss_discrete)(
@@ -418,12 +424,17 @@ class _Updater:
         if spec.discrete:
             m = mask if mask is not None else jnp.ones(smp.index.shape + (spec.action_dim,),
                                                        bool)
-            probs = jax.vmap(lambda o, zm, mm: L.mixture_probs(policy, o, zm, mm))(obs, zs, m)
-            mi_actions = jnp.mean(jax.vmap(L.discrete_action_mi)(probs, lw))
-            mi_latent = jnp.mean(jax.vmap(L.discrete_latent_mi)(probs, lw))
+            if self.own_first:  # each transition's full mixture: its own z, then the others
+                zs = jnp.concatenate([z[:, None], jnp.broadcast_to(zs, (z.shape[0],) + zs.shape)],
+                                     axis=1)
+                probs = jax.vmap(lambda o, zm, mm: L.mixture_probs(policy, o, zm, mm))(obs, zs, m)
+            else:
+                probs = jax.vmap(lambda o, mm: L.mixture_probs(policy, o, zs, mm))(obs, m)
+            mi_actions = jnp.mean(jax.vmap(L.discrete_action_mi, in_axes=(0, None))(probs, lw))
+            mi_latent = jnp.mean(jax.vmap(L.discrete_latent_mi, in_axes=(0, None))(probs, lw))
         else:
-            h_marg = jax.vmap(lambda o, zz, zm, w, sm: L.policy_entropies(
-                policy, o, zz, zm, w, sm, "marginal"))(obs, z, zs, lw, smp)
+            h_marg = jax.vmap(lambda o, zz, sm: L.policy_entropies(
+                policy, o, zz, zs, lw, sm, "marginal", own=self.own_first))(obs, z, smp)
             mi_latent = jnp.mean(h_marg + smp.logp_mi)
             mi_actions = self._ksg_action_mi(key_k, policy, obs[0])
         return {"mi_bound": mi_bound, "mi_actions": mi_actions, "mi_latent": mi_latent}
