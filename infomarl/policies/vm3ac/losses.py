@@ -95,7 +95,7 @@ def _marginal_probs(policy: Policy, feats: Array, own_probs: Array | None, zs: A
     sample's own latent, ``[N, n]``) as the mixture's first component (``log_w`` then has one
     entry more than ``zs``)."""
     w = jnp.exp(log_w)
-    probs = jax.nn.softmax(policy.dists_from_features(feats, zs, mask))  # [M, N, n]
+    probs = mixture_probs(policy, None, zs, mask, features=feats)  # [M, N, n]
     if own_probs is None:
         return jnp.einsum("m,mnk->nk", w, probs)
     return w[0] * own_probs + jnp.einsum("m,mnk->nk", w[1:], probs)

@@ -212,8 +212,9 @@ class _Updater:
         policy is distributed as with draws of its own (only the estimates of different
         transitions become correlated), an update draws ``B Z + K Z`` normals instead of
         ``B (K + 1) Z``, and the mixture's heads stay one matrix product over the batch
-        instead of ``B N`` small ones (at the MPE preset a batched mixture was about a fifth of
-        a VM3-AC update on a CPU). A categorical latent's mixture is its every value."""
+        instead of ``B N`` small ones (at the MPE preset with 4 seeds a VM3-AC update took
+        about 10 % less time on a CPU than with the mixture repeated per transition). A
+        categorical latent's mixture is its every value."""
         c = self.config
         key_z, key_m = jax.random.split(key)
         z = jax.vmap(lambda k: draw_latent(k, c.latent, c.z_size))(jax.random.split(key_z, b))
