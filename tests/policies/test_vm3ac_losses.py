@@ -214,7 +214,8 @@ def test_shared_mixture_with_own_latent_first_is_the_per_transition_mixture(disc
     each transition's own ``z`` as the first component) gives the loss and the actors'
     gradient of the per-transition mixture ``[z_b, shared]`` (checked by hand above), for
     both action kinds. Both sides are float32 sums of the same terms in another order, hence
-    the 1e-5 relative tolerance."""
+    1e-5 relative on the loss and the entropies, and 1e-4 on the gradients (whose smallest
+    entries lose more digits to cancellation)."""
     _, params = disc if discrete else cont
     b, k = 3, 2
     z_size = LATENTS if discrete else 2
