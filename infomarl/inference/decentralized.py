@@ -801,6 +801,8 @@ def shard_team(team: Team, mesh: Mesh) -> Team:
     belief = type(belief)(jax.tree.map(lambda v: place(v, parts), belief.particles),
                           place(belief.log_weights, parts))
     rest = team.filters._replace(belief=belief)
+    if rest.log_target is not None:  # per particle, like the weights
+        rest = rest._replace(log_target=place(rest.log_target, parts))
     rest = rest._replace(**{f: jax.tree.map(lambda v: place(v, agents), getattr(rest, f))
                             for f in ("log", "log_evidence", "log_step_scale", "num_updates")})
     if isinstance(team.shared, SharingState):

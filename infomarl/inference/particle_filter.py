@@ -74,6 +74,14 @@ class FilterState(NamedTuple):
         log_evidence: running estimate of ``log p(y_1:t)`` (nats).
         log_step_scale: log of the adapted multiplier on the MCMC step size.
         num_updates: number of ``update`` calls made (int).
+        log_target: ``[N]`` each particle's log target in unconstrained space, the density
+            resample-moves sample: ``log prior + log |jacobian| + sum`` of the log's
+            log-likelihood terms (plus the fused factor at the last update's ``new``
+            coefficients, with ``factor_fn``). The kernel keeps it through every reweighting,
+            move and log overflow, so a move starts its chains from it instead of evaluating
+            the whole log once more (one pass of the log per move, about 1/(K + 1) of its
+            cost). ``None`` (a state built by hand from a belief and a log): moves evaluate
+            the target at the resampled particles, and the kernel returns ``None`` again.
     """
 
     belief: ParticleBelief
@@ -81,6 +89,7 @@ class FilterState(NamedTuple):
     log_evidence: Array
     log_step_scale: Array
     num_updates: Array
+    log_target: Array | None = None
 
 
 class UpdateInfo(NamedTuple):
@@ -429,7 +438,17 @@ def init(key: PRNGKey, scenario: Scenario, num_particles: int, capacity: int) ->
     belief = ParticleBelief.from_prior(key, scenario, num_particles)
     dtype = belief.log_weights.dtype
     return FilterState(belief, MeasurementLog.empty(capacity, dtype), jnp.zeros((), dtype),
-                       jnp.zeros((), dtype), jnp.zeros((), jnp.int32))
+                       jnp.zeros((), dtype), jnp.zeros((), jnp.int32),
+                       _prior_target(belief.particles, scenario.prior).astype(dtype))
+
+
+def _prior_target(params: SourceParams, prior: SourcePrior) -> Array:
+    """``[N]`` log prior density of the particles in unconstrained space (``_log_target`` of
+    an empty log, computed as it does: through ``z`` and back)."""
+    z = to_unconstrained(params, prior)
+    p, log_jac = from_unconstrained(z, prior)
+    out = prior.log_prob(p) + log_jac
+    return jnp.where(jnp.isnan(out), -jnp.inf, out)
 
 
 class _ChainsState(NamedTuple):
@@ -481,18 +500,18 @@ def _blackjax_chains(init_one: Callable, step_one: Callable):
     return jax.vmap(init_one), step
 
 
-def _run_chains(key, z, init_fn, step_fn, steps: tuple[int, int], whiten, tolerance):
-    """MCMC transitions from each row of ``z`` (all chains in one batched step).
+def _run_chains(key, states, step_fn, steps: tuple[int, int], whiten, tolerance):
+    """MCMC transitions from each chain of ``states`` (all chains in one batched step).
 
-    ``init_fn(z) -> states`` and ``step_fn(key, states) -> (states, acceptance[n])`` act on
-    every chain at once (``states.position`` is ``[n, d]``). Runs ``steps[0]`` transitions,
-    then (if ``steps[1] > steps[0]``) more while the mean squared whitened jump ``mean_i
-    |whiten @ (z_i - z0_i)|^2`` grows by more than ``tolerance`` per step, up to
-    ``steps[1]``. Returns ``(positions, mean acceptance, number of steps)``.
+    ``states`` holds every chain at once (``states.position`` ``[n, d]``, ``states.logdensity``
+    ``[n]``) and ``step_fn(key, states) -> (states, acceptance[n])`` advances them all. Runs
+    ``steps[0]`` transitions, then (if ``steps[1] > steps[0]``) more while the mean squared
+    whitened jump ``mean_i |whiten @ (z_i - z0_i)|^2`` grows by more than ``tolerance`` per
+    step, up to ``steps[1]``. Returns ``(final states, mean acceptance, number of steps)``.
     """
     lo, hi = steps
+    z = states.position
     dtype = z.dtype
-    states = init_fn(z)
 
     def body(carry):
         key, states, count, acc_sum, msd, _ = carry
@@ -515,7 +534,7 @@ def _run_chains(key, z, init_fn, step_fn, steps: tuple[int, int], whiten, tolera
     zero = jnp.zeros((), dtype)
     _, states, count, acc_sum, _, _ = jax.lax.while_loop(
         cond, body, (key, states, jnp.zeros((), jnp.int32), zero, zero, zero))
-    return states.position, acc_sum / jnp.maximum(count, 1), count
+    return states, acc_sum / jnp.maximum(count, 1), count
 
 
 class FilterKernel:
@@ -614,15 +633,22 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
     gain_estimator = opts.gain_estimator
 
     def resample_move(key, params, log_w, log, temper, bucket, scenario, log_step_scale,
-                      coeffs=None):
+                      coeffs=None, target=None):
+        """Resample, then MCMC. ``target``: ``[n]`` the particles' current log target (the
+        chains start from it), or ``None`` (evaluated at the resampled particles). Returns
+        the moved particles, mean acceptance, step scale, steps, and the log target ``[n]``
+        at the moved particles."""
         key_resample, key_move = jax.random.split(key)
         n = log_w.shape[0]
         idx = resampler(key_resample, jax.nn.softmax(log_w), n)
         z = z0 = to_unconstrained(params, scenario.prior)[idx]
         dtype = z.dtype
+        logdensity = partial(_log_target, scenario=scenario, log=log, log_temper=temper,
+                             bucket=bucket, factor_fn=factor_fn, factor_coeffs=coeffs)
         if steps[1] == 0:
             moved, _ = from_unconstrained(z, scenario.prior)
-            return moved, jnp.zeros((), dtype), log_step_scale, jnp.zeros((), jnp.int32)
+            lp = jax.vmap(logdensity)(z) if target is None else target[idx]
+            return moved, jnp.zeros((), dtype), log_step_scale, jnp.zeros((), jnp.int32), lp
         # Proposal geometry from the resampled cloud; a relative jitter keeps it positive
         # definite when the particles have (nearly) collapsed.
         cov = jnp.cov(z, rowvar=False).astype(dtype)
@@ -631,25 +657,29 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
         chol = jnp.linalg.cholesky(cov)
         whiten = jax.scipy.linalg.solve_triangular(chol, jnp.eye(3, dtype=dtype), lower=True)
         s = step_scale * jnp.exp(log_step_scale)
-        logdensity = partial(_log_target, scenario=scenario, log=log, log_temper=temper,
-                             bucket=bucket, factor_fn=factor_fn, factor_coeffs=coeffs)
         if move == "rwmh":
             init_fn, step_fn = _random_walk_chains(logdensity, s * chol)
-        else:
+            # The kept log target saves the chains' initial pass over the log.
+            states = init_fn(z) if target is None else _ChainsState(z, target[idx])
+        else:  # HMC needs the gradient at the start: blackjax's init evaluates it
             kernel = blackjax.mcmc.hmc.build_kernel()
             init_fn, step_fn = _blackjax_chains(
                 lambda p: blackjax.mcmc.hmc.init(p, logdensity),
                 lambda k, st: kernel(k, st, logdensity, s, cov, num_integration_steps))
-        z, acc, count = _run_chains(key_move, z, init_fn, step_fn, steps, whiten,
-                                    opts.jump_tolerance)
+            states = init_fn(z)
+        lp0 = states.logdensity
+        states, acc, count = _run_chains(key_move, states, step_fn, steps, whiten,
+                                         opts.jump_tolerance)
         # A non-finite proposal geometry (overflowing covariance) must not leak NaN particles:
         # such chains stay where resampling put them.
-        z = jnp.where(jnp.all(jnp.isfinite(z), -1, keepdims=True), z, z0)
+        finite = jnp.all(jnp.isfinite(states.position), -1)
+        z = jnp.where(finite[:, None], states.position, z0)
+        lp = jnp.where(finite, states.logdensity, lp0)
         acc = jnp.where(jnp.isfinite(acc), acc, 0.0)
         if adapt_step:
             log_step_scale = jnp.clip(log_step_scale + 0.5 * (acc - target_acceptance), -5, 3)
         moved, _ = from_unconstrained(z, scenario.prior)
-        return moved, acc, log_step_scale, count
+        return moved, acc, log_step_scale, count, lp
 
     def batch_ll(params, scenario, xy, y, valid, increment):
         ll = _batch_ll(params, scenario, xy, y, valid)
@@ -672,13 +702,17 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
         accepted = valid & ~outlier
         num_new = jnp.sum(accepted.astype(jnp.int32))
         log_overflow = (state.log.count + num_new > state.log.capacity) & (num_new > 0)
-        log, slots = state.log, []
+        log, slots, gone = state.log, [], []
         for b in range(batch):
-            slots.append(log.count % log.capacity)
+            slot = log.count % log.capacity
+            slots.append(slot)
+            # An accepted entry that lands on a held slot drops that measurement from the log.
+            gone.append((log.xy[slot], log.y[slot], log.mask[slot] & accepted[b]))
             log = log.append(xy[b], y[b], valid=accepted[b])
         slots = jnp.stack(slots)
+        gone = tuple(jnp.stack(v) for v in zip(*gone, strict=True))
         return (log_w0, ll0, unnorm - inc, inc, plain_ess, outlier, accepted, log, slots,
-                log.mask.astype(dtype), log_overflow)
+                log.mask.astype(dtype), log_overflow, gone)
 
     def solve_delta(lw, ll, remaining, threshold):
         """Largest delta in (0, remaining] keeping ESS >= threshold, floored at 1/stages."""
@@ -702,6 +736,7 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
         acc_sum: Array
         log_step_scale: Array
         mcmc_steps: Array
+        target: Array | None  # [A, N] log target without the batch (lam = 0), if kept
 
     def team_step(keys: PRNGKey, states: FilterState, scenario: Scenario, xy: ArrayLike,
                   y: ArrayLike, valid: ArrayLike,
@@ -722,11 +757,30 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
             prev_c, new_c = (jnp.asarray(f, dtype) for f in factor)
         incr_c = new_c - prev_c
         (log_w0, ll0, log_w_plain, inc_plain, plain_ess, outlier, accepted, logs, slots,
-         base_temper, log_overflow) = jax.vmap(prepare, in_axes=(0, None, 0, 0, 0, 0))(
+         base_temper, log_overflow, gone) = jax.vmap(prepare, in_axes=(0, None, 0, 0, 0, 0))(
             states, scenario, xy, y, valid, incr_c)
         zeros = jnp.zeros((num_filters,), dtype)
         izeros = jnp.zeros((num_filters,), jnp.int32)
         keys = jnp.asarray(keys)
+        # The kept log target (FilterState.log_target) before this batch: the slots the batch
+        # overwrites leave it. It stays exact only while every accepted entry of a batch stays
+        # in the log (a batch no larger than the log); otherwise it is evaluated afresh below.
+        keep_target = states.log_target is not None
+        exact_target = keep_target and y.shape[1] <= logs.capacity
+        t0 = None
+        if exact_target:
+            t0 = states.log_target.astype(dtype)
+
+            def drop(_):
+                gone_xy, gone_y, gone_mask = gone
+                d = jax.vmap(lambda ps, gx, gy, gm: jax.vmap(
+                    lambda p: scenario.log_likelihood(p, gx, gy, mask=gm))(ps))(
+                    states.belief.particles, gone_xy, gone_y, gone_mask)
+                # A term that was not finite made the particle's target -inf: it stays so.
+                d = jnp.where(jnp.isfinite(d), d, jnp.inf)
+                return jnp.where(jnp.isfinite(t0), t0 - d, t0)
+
+            t0 = jax.lax.cond(jnp.any(gone[2]), drop, lambda _: t0, None)
 
         def plain(_):
             """Every filter keeps its ESS: one stage, no move, no tempering loop."""
@@ -735,7 +789,7 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
             kl = _reweighting_kl(log_w, ll0, jnp.ones((num_filters, 1), dtype), increment)
             return Carry(keys, states.belief.particles, log_w, ll0, jnp.ones_like(zeros),
                          increment, jnp.where(outlier, 0.0, kl), (~outlier).astype(jnp.int32),
-                         izeros, zeros, states.log_step_scale, izeros)
+                         izeros, zeros, states.log_step_scale, izeros, t0)
 
         def cond(c: Carry):
             return jnp.any((c.lam < 1.0) & ~outlier)
@@ -774,26 +828,35 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
                 # One prefix bucket for the whole team: unbatched, so the switch stays a switch.
                 bucket = _bucket_index(prefix_buckets(logs.capacity), jnp.max(logs.size))
 
-                def one(k, params, lw, log, tmp, lss, coeffs):
-                    return resample_move(k, params, lw, log, tmp, bucket, scenario, lss, coeffs)
+                def one(k, params, lw, log, tmp, lss, coeffs, target):
+                    return resample_move(k, params, lw, log, tmp, bucket, scenario, lss, coeffs,
+                                         target)
 
                 # The factor is tempered with the batch: previous + lam * increment.
                 coeffs = prev_c + lam[:, None] * incr_c
+                # The move's target: the kept one plus lam of the batch (and factor increment).
+                target = None if c.target is None else c.target + lam[:, None] * c.ll
 
                 def move_some(size):
                     """Moves for the ``size`` filters that need them first (compaction)."""
                     def run_moves(_):
                         idx = jnp.argsort(~do_move, stable=True)[:size]
                         take = lambda v: v[idx]
-                        params, acc, lss, count = jax.vmap(one)(
+                        params, acc, lss, count, lp = jax.vmap(one)(
                             key_move[idx], jax.tree.map(take, c.params), log_w[idx],
                             jax.tree.map(take, logs), temper[idx], c.log_step_scale[idx],
-                            coeffs[idx])
+                            coeffs[idx], None if target is None else target[idx])
                         ll = jax.vmap(batch_ll, in_axes=(0, None, 0, 0, 0, 0))(
                             params, scenario, xy[idx], y[idx], valid[idx], incr_c[idx])
                         put = lambda full, part: full.at[idx].set(part)
+                        kept = None
+                        if c.target is not None:
+                            # Back to lam = 0: the move's target less lam of the batch.
+                            base = jnp.where(jnp.isfinite(lp), lp - lam[idx, None] * ll, -jnp.inf)
+                            kept = put(c.target, base)
                         return (jax.tree.map(put, c.params, params), put(c.ll, ll),
-                                put(zeros, acc), put(c.log_step_scale, lss), put(izeros, count))
+                                put(zeros, acc), put(c.log_step_scale, lss), put(izeros, count),
+                                kept)
 
                     return run_moves
 
@@ -805,9 +868,9 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
                                       [move_some(k) for k in sizes], None)
 
             def skipped(_):
-                return c.params, c.ll, zeros, c.log_step_scale, izeros
+                return c.params, c.ll, zeros, c.log_step_scale, izeros, c.target
 
-            m_params, m_ll, m_acc, m_lss, m_steps = jax.lax.cond(
+            m_params, m_ll, m_acc, m_lss, m_steps, m_target = jax.lax.cond(
                 jnp.any(do_move), moved, skipped, None)
             pick = lambda a, b: jnp.where(do_move.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
             params = jax.tree.map(pick, m_params, c.params)
@@ -818,11 +881,12 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
                          c.moves + do_move.astype(jnp.int32),
                          c.acc_sum + jnp.where(do_move, m_acc, 0.0),
                          pick(m_lss, c.log_step_scale),
-                         c.mcmc_steps + jnp.where(do_move, m_steps, 0))
+                         c.mcmc_steps + jnp.where(do_move, m_steps, 0),
+                         None if c.target is None else pick(m_target, c.target))
 
         def tempered(_):
             init_carry = Carry(keys, states.belief.particles, log_w0, ll0, zeros, zeros, zeros,
-                               izeros, izeros, zeros, states.log_step_scale, izeros)
+                               izeros, izeros, zeros, states.log_step_scale, izeros, t0)
             return jax.lax.while_loop(cond, body, init_carry)
 
         easy = outlier | (plain_ess >= threshold * (1.0 + 1e-4))
@@ -838,8 +902,17 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
         new_belief = ParticleBelief(c.params, c.log_w)
         ess = jnp.where(outlier, jax.vmap(ParticleBelief.ess)(states.belief), plain_ess)
         acc = jnp.where(c.moves > 0, c.acc_sum / jnp.maximum(c.moves, 1), jnp.nan)
+        log_target = None
+        if exact_target:  # the whole batch joins the kept target (an outlier's stays)
+            log_target = jnp.where(outlier[:, None], c.target, c.target + c.ll)
+        elif keep_target:  # a batch larger than the log: evaluated afresh over the log
+            log_target = jax.vmap(lambda p, lg, cf: jax.vmap(partial(
+                _log_target, scenario=scenario, log=lg, log_temper=lg.mask.astype(dtype),
+                factor_fn=factor_fn, factor_coeffs=cf))(to_unconstrained(p, scenario.prior)))(
+                c.params, logs, new_c)
+            log_target = jnp.where(outlier[:, None], states.log_target, log_target)
         new_states = FilterState(new_belief, logs, states.log_evidence + c.increment,
-                                 c.log_step_scale, states.num_updates + 1)
+                                 c.log_step_scale, states.num_updates + 1, log_target)
         info = UpdateInfo(ess, acc, c.moves > 0, c.increment, info_gain, outlier, log_overflow,
                           c.stage, c.moves, c.mcmc_steps)
         return new_states, info

@@ -592,3 +592,62 @@ def test_stage_gain_matches_the_exact_kl_along_the_tempered_path(sigma):
     # KLs (and of the schedule, which at finite N ends each stage at a random ESS).
     se = gain.std(ddof=1) / np.sqrt(a)
     assert abs(gain.mean() - path) < 4 * se + stages / n
+
+
+# -- the kept log target (FilterState.log_target) ---------------------------------------------
+def _fresh_log_target(scenario, state, factor_fn=None, coeffs=None):
+    """``[N]`` the moves' target at the state's particles, evaluated over its whole log."""
+    z = pf.to_unconstrained(state.belief.particles, scenario.prior)
+    temper = state.log.mask.astype(z.dtype)
+    return jax.vmap(lambda zz: pf._log_target(zz, scenario, state.log, temper,
+                                              factor_fn=factor_fn, factor_coeffs=coeffs))(z)
+
+
+def _linear_factor(params, coeffs):
+    """A fused log-factor linear in ``coeffs[2]`` (the shape consensus fusion passes)."""
+    return coeffs[0] * params.x / 100.0 + coeffs[1] * params.log_rate
+
+
+@pytest.mark.parametrize(("batch", "capacity"), [(1, 24), (3, 10), (3, 2)])
+def test_kept_log_target_is_the_log_target_after_moves_overflow_and_factors(x64, batch,
+                                                                              capacity):
+    """The kernel's kept ``log_target`` equals the moves' target evaluated afresh over the log
+    after tempered updates with moves, a log that wraps (its dropped slots leave the target),
+    a fused factor whose coefficients change each update, and a batch larger than the log
+    (``(3, 2)``: the target is then evaluated afresh). In float64 (``x64``) the kept sum and
+    the fresh one differ only by reassociation, ~1e-12 relative over these ~1e2-nat sums, so
+    1e-8 (relative and absolute) separates rounding from any missing or doubled term (each
+    term is O(1) nat)."""
+    scenario, _, xy, y = simulated_release(48)
+    kernel = jax.jit(pf.build_kernel(factor_fn=_linear_factor).step)
+    state = pf.init(jax.random.key(0), scenario, 400, capacity=capacity)
+    coeffs = jnp.zeros(2)
+    moves = overflows = 0
+    for t in range(0, 48 - batch + 1, batch):
+        new = coeffs + jnp.array([0.3, -0.2]) * (1 + t % 3)
+        state, info = kernel(jax.random.key(t), state, scenario, xy[t:t + batch],
+                             y[t:t + batch], factor=(coeffs, new))
+        coeffs = new
+        moves += int(info.num_moves)
+        overflows += bool(info.log_overflow)
+    assert moves >= 3 and overflows >= 3  # the paths under test ran
+    fresh = _fresh_log_target(scenario, state, _linear_factor, coeffs)
+    alive = np.asarray(state.belief.log_weights) > -np.inf
+    assert alive.sum() > 100
+    np.testing.assert_allclose(np.asarray(state.log_target)[alive], np.asarray(fresh)[alive],
+                               rtol=1e-8, atol=1e-8)
+
+
+def test_a_state_without_kept_target_moves_the_same(x64):
+    """A hand-built state without ``log_target`` (``None``): moves evaluate the target at the
+    resampled particles instead, the kernel hands ``None`` back, and with the same keys the
+    particles follow the same paths as with the kept target (float64: the two initial values
+    differ by ~1e-13 nat, far from flipping an accept)."""
+    scenario, _, xy, y = simulated_release(32)
+    state = pf.init(jax.random.key(0), scenario, 300, capacity=32)
+    bare = state._replace(log_target=None)
+    kept, info = pf.run(jax.random.key(1), state, scenario, xy, y)
+    plain, _ = pf.run(jax.random.key(1), bare, scenario, xy, y)
+    assert int(info.num_moves.sum()) >= 2 and plain.log_target is None
+    np.testing.assert_allclose(plain.belief.array(), kept.belief.array(), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(plain.log_evidence, kept.log_evidence, rtol=1e-10)
