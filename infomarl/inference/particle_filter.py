@@ -647,7 +647,8 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
                              bucket=bucket, factor_fn=factor_fn, factor_coeffs=coeffs)
         if steps[1] == 0:
             moved, _ = from_unconstrained(z, scenario.prior)
-            lp = jax.vmap(logdensity)(z) if target is None else target[idx]
+            # Without a kept target nobody reads it: no pass over the log for it.
+            lp = jnp.zeros((n,), dtype) if target is None else target[idx]
             return moved, jnp.zeros((), dtype), log_step_scale, jnp.zeros((), jnp.int32), lp
         # Proposal geometry from the resampled cloud; a relative jitter keeps it positive
         # definite when the particles have (nearly) collapsed.

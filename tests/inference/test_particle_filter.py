@@ -608,18 +608,23 @@ def _linear_factor(params, coeffs):
     return coeffs[0] * params.x / 100.0 + coeffs[1] * params.log_rate
 
 
-@pytest.mark.parametrize(("batch", "capacity"), [(1, 24), (3, 10), (3, 2)])
-def test_kept_log_target_is_the_log_target_after_moves_overflow_and_factors(x64, batch,
-                                                                              capacity):
+@pytest.mark.parametrize(("batch", "capacity", "options"), [
+    (1, 24, {}), (3, 10, {}), (3, 2, {}),
+    (1, 24, {"num_mcmc_steps": 0, "max_mcmc_steps": None}),
+    pytest.param(1, 24, {"move": "hmc", "max_mcmc_steps": None}, marks=pytest.mark.slow),
+])
+def test_kept_log_target_is_the_log_target_after_moves_overflow_and_factors(
+        x64, batch, capacity, options):
     """The kernel's kept ``log_target`` equals the moves' target evaluated afresh over the log
     after tempered updates with moves, a log that wraps (its dropped slots leave the target),
     a fused factor whose coefficients change each update, and a batch larger than the log
-    (``(3, 2)``: the target is then evaluated afresh). In float64 (``x64``) the kept sum and
+    (``(3, 2)``: the target is then evaluated afresh); also when resampling does not move
+    (``num_mcmc_steps=0``) and with HMC moves. In float64 (``x64``) the kept sum and
     the fresh one differ only by reassociation, ~1e-12 relative over these ~1e2-nat sums, so
     1e-8 (relative and absolute) separates rounding from any missing or doubled term (each
     term is O(1) nat)."""
     scenario, _, xy, y = simulated_release(48)
-    kernel = jax.jit(pf.build_kernel(factor_fn=_linear_factor).step)
+    kernel = jax.jit(pf.build_kernel(factor_fn=_linear_factor, **options).step)
     state = pf.init(jax.random.key(0), scenario, 400, capacity=capacity)
     coeffs = jnp.zeros(2)
     moves = overflows = 0
