@@ -74,11 +74,16 @@ def rank_and_cover(xy: np.ndarray, w: np.ndarray, source: np.ndarray) -> tuple[f
     dens = _kde(xy, w, xy)
     at_source = _kde(xy, w, source[None])[0]
     rank = float(np.sum(w[dens > at_source]))
+    return rank, in_gaussian_region(xy, w, source)
+
+
+def in_gaussian_region(xy: np.ndarray, w: np.ndarray, point: np.ndarray) -> bool:
+    """Whether ``point`` lies in the ``LEVEL`` ellipse of the weighted mean and covariance of
+    ``xy[N, 2]`` (weights ``w`` summing to 1; chi-square, 2 degrees of freedom)."""
     mean = w @ xy
     cov = (xy - mean).T @ ((xy - mean) * w[:, None]) + 1e-9 * np.eye(2)
-    d = source - mean
-    inside = float(d @ np.linalg.solve(cov, d)) <= stats.chi2.ppf(LEVEL, 2)
-    return rank, inside
+    d = point - mean
+    return float(d @ np.linalg.solve(cov, d)) <= stats.chi2.ppf(LEVEL, 2)
 
 
 def exact_posterior(log_joint, centre, half, xy, y, mask):
@@ -196,13 +201,8 @@ def main() -> None:
         truth_z.append((truth3 - mean) / sd)
         z_filter.append([(m - mean) / sd for m, _ in moments])
         sd_ratio.append([s / sd for _, s in moments])
-        marg = grid_w.sum(2)
         cells = np.stack(np.meshgrid(*axes[:2], indexing="ij"), -1).reshape(-1, 2)
-        mw = marg.ravel()
-        m2 = mw @ cells
-        cov = (cells - m2).T @ ((cells - m2) * mw[:, None])
-        d = truth - m2
-        exact_gauss.append(float(d @ np.linalg.solve(cov, d)) <= stats.chi2.ppf(LEVEL, 2))
+        exact_gauss.append(in_gaussian_region(cells, grid_w.sum(2).ravel(), truth))
     ranks = np.asarray(ranks)
     per_release = ranks.reshape(NUM_RELEASES, -1)
     exact_ranks, truth_z = np.asarray(exact_ranks), np.asarray(truth_z)

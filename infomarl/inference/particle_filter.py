@@ -232,9 +232,7 @@ def _log_target(z: Array, scenario: Scenario, log: MeasurementLog, log_temper: A
     holding every weighted slot; ``None`` sums all slots. ``factor_fn(params, coeffs)`` adds
     an extra log-likelihood factor (e.g. the fused likelihood of teammates' data).
     """
-    params, log_jac = from_unconstrained(z, scenario.prior)
-    # The uniform box prior is constant inside; z-space never leaves the box.
-    lp = scenario.prior.log_prob(params) + log_jac
+    params, lp = _prior_term(z, scenario.prior)
     if factor_fn is not None:
         lp = lp + factor_fn(params, factor_coeffs)
 
@@ -442,12 +440,18 @@ def init(key: PRNGKey, scenario: Scenario, num_particles: int, capacity: int) ->
                        _prior_target(belief.particles, scenario.prior).astype(dtype))
 
 
+def _prior_term(z: Array, prior: SourcePrior) -> tuple[SourceParams, Array]:
+    """``(params, log prior density in unconstrained space)`` at ``z[..., 3]``: the prior part
+    of :func:`_log_target`."""
+    params, log_jac = from_unconstrained(z, prior)
+    # The uniform box prior is constant inside; z-space never leaves the box.
+    return params, prior.log_prob(params) + log_jac
+
+
 def _prior_target(params: SourceParams, prior: SourcePrior) -> Array:
-    """``[N]`` log prior density of the particles in unconstrained space (``_log_target`` of
-    an empty log, computed as it does: through ``z`` and back)."""
-    z = to_unconstrained(params, prior)
-    p, log_jac = from_unconstrained(z, prior)
-    out = prior.log_prob(p) + log_jac
+    """``[N]`` the particles' log target of an empty log (through ``z`` and back, as the
+    moves compute it)."""
+    _, out = _prior_term(to_unconstrained(params, prior), prior)
     return jnp.where(jnp.isnan(out), -jnp.inf, out)
 
 
