@@ -24,6 +24,7 @@ from functools import partial
 from typing import NamedTuple
 
 import blackjax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -54,7 +55,8 @@ __all__ = [
     "to_unconstrained",
     "prefix_buckets",
     "FINE_BUCKETS_FROM",
-    "move_batch_sizes",
+    "move_chunk_size",
+    "MOVE_CHUNK",
     "from_unconstrained",
     "MOVE_METHODS",
     "GAIN_ESTIMATORS",
@@ -206,17 +208,18 @@ def prefix_buckets(capacity: int) -> tuple[int, ...]:
 FINE_BUCKETS_FROM = 256
 
 
-def move_batch_sizes(num_filters: int) -> tuple[int, ...]:
-    """Static batch sizes the team kernel runs resample-moves at: ``A/4, A/2, A`` for teams of
-    16 or more, else ``A``.
+def move_chunk_size(num_filters: int) -> int:
+    """Filters per resample-move batch in a team of ``num_filters``: ``min(MOVE_CHUNK, A)``.
 
-    Filters that need a move are gathered first and only the smallest size that holds them is
-    computed (a ``lax.switch``), so the cost follows the number of filters that move rather
-    than the team size; small teams keep one branch (less to compile).
+    The team kernel gathers the filters that need a move and moves them ``chunk`` at a time,
+    as many chunks as they fill, so a team of many filters (a batch of envs folded into one
+    team) pays for the filters that move, rounded up to a chunk.
     """
-    if num_filters < 16:
-        return (num_filters,)
-    return tuple(sorted({-(-num_filters // 4), -(-num_filters // 2), num_filters}))
+    return min(MOVE_CHUNK, num_filters)
+
+
+#: The largest number of filters moved together by the team kernel (:func:`move_chunk_size`).
+MOVE_CHUNK = 8
 
 
 def _bucket_index(prefixes: tuple[int, ...], size: Array) -> Array:
@@ -541,6 +544,52 @@ def _run_chains(key, states, step_fn, steps: tuple[int, int], whiten, tolerance)
     return states, acc_sum / jnp.maximum(count, 1), count
 
 
+def _fold_vmapped_teams(team_step: Callable) -> Callable:
+    """``team_step`` whose ``jax.vmap`` folds the mapped axis into the team axis.
+
+    Under a plain ``vmap`` (a batch of envs, each with its own team; the seeds of a training
+    run) every ``lax.cond`` / ``lax.switch`` of the kernel becomes a select: every team pays
+    for the tempering loop and the resample-move of any of them. The batching rule here
+    instead runs the ``B`` teams of ``A`` filters as one team of ``B * A`` filters, whose
+    branches are decided once for all (and whose moves are compacted to the filters that
+    need them, :func:`move_chunk_size`). It recurses, so nested ``vmap`` s fold into one team
+    as well. The scenario must be shared by the mapped teams; where it is mapped too (each
+    team with its own scenario), the kernel is batched the ordinary way.
+    """
+
+    def folded(keys, states, scenario, xy, y, valid, factor=None):
+        args = (keys, states, scenario, xy, y, valid, factor)
+        dynamic, static = eqx.partition(args, eqx.is_array)
+
+        @jax.custom_batching.custom_vmap
+        def call(dyn):
+            return team_step(*eqx.combine(dyn, static))
+
+        @call.def_vmap
+        def rule(axis_size, in_batched, dyn):
+            (batched,) = in_batched
+            if any(jax.tree.leaves(batched[2])):  # a scenario per team: ordinary batching
+                dyn = jax.tree.map(
+                    lambda v, b: v if b else jnp.broadcast_to(v, (axis_size, *v.shape)),
+                    dyn, batched)
+                out = jax.vmap(lambda d: team_step(*eqx.combine(d, static)))(dyn)
+            else:
+                def fold(v, b):
+                    v = v if b else jnp.broadcast_to(v, (axis_size, *v.shape))
+                    return v.reshape((axis_size * v.shape[1], *v.shape[2:]))
+
+                flat = list(dyn)
+                for i in (0, 1, 3, 4, 5, 6):  # everything with a team axis
+                    flat[i] = jax.tree.map(fold, dyn[i], batched[i])
+                out = call(tuple(flat))  # through the rule again under an outer vmap
+                out = jax.tree.map(lambda v: v.reshape((axis_size, -1, *v.shape[1:])), out)
+            return out, jax.tree.map(lambda _: True, out)
+
+        return call(dynamic)
+
+    return folded
+
+
 class FilterKernel:
     """The pure kernels :func:`build_kernel` returns: ``FilterKernel(step, team_step)``.
 
@@ -549,11 +598,12 @@ class FilterKernel:
             for one filter.
         team_step: ``team_step(keys[A], states[A], scenario, xy[A, B, 2], y[A, B],
             valid[A, B], factor=None) -> (states, infos)`` for a team of ``A`` filters, every
-            output with a leading axis ``A``. Equivalent to ``jax.vmap(step)`` but faster: the
-            tempering loop and the resample-move branch are decided for the whole team (a move
-            runs, batched, only when some filter needs one, and in teams of 16 or more only for
-            the filters that need it, see :func:`move_batch_sizes`), whereas under a plain
-            ``vmap`` every stage computes the moves of every filter.
+            output with a leading axis ``A``. The tempering loop and the resample-move
+            branch are decided for the whole team: a move runs only when some filter needs
+            one, and only for the filters that need it, a chunk at a time (see
+            :func:`move_chunk_size`). ``jax.vmap`` of either kernel (over envs, seeds) folds
+            the mapped axis into the team axis, so a batch of teams runs as one team instead
+            of every team computing the branches of all.
 
     Calling the kernel is calling ``step``; it unpacks as ``step, team_step = kernel``.
     """
@@ -612,8 +662,10 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
     exactly when ``factor_fn`` is given.
 
     The kernels are pure and jittable with static shapes and do not jit themselves; ``jax.jit``
-    them at the outermost caller, and ``jax.vmap`` ``step`` over a leading axis of states
-    (``team_step`` does that faster).
+    them at the outermost caller. ``jax.vmap`` of ``step`` over a leading axis of states is
+    ``team_step`` over that axis, and ``jax.vmap`` of ``team_step`` (a batch of envs, the
+    seeds of a training run) runs the teams as one: the mapped axes fold into the team axis,
+    so the kernels' branches stay branches instead of selects that compute both sides.
 
     Raises:
         ValueError/TypeError: bad options, or a ``factor_fn`` that is not callable.
@@ -842,35 +894,39 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
                 # The move's target: the kept one plus lam of the batch (and factor increment).
                 target = None if c.target is None else c.target + lam[:, None] * c.ll
 
-                def move_some(size):
-                    """Moves for the ``size`` filters that need them first (compaction)."""
-                    def run_moves(_):
-                        idx = jnp.argsort(~do_move, stable=True)[:size]
-                        take = lambda v: v[idx]
-                        params, acc, lss, count, lp = jax.vmap(one)(
-                            key_move[idx], jax.tree.map(take, c.params), log_w[idx],
-                            jax.tree.map(take, logs), temper[idx], c.log_step_scale[idx],
-                            coeffs[idx], None if target is None else target[idx])
-                        ll = jax.vmap(batch_ll, in_axes=(0, None, 0, 0, 0, 0))(
-                            params, scenario, xy[idx], y[idx], valid[idx], incr_c[idx])
-                        put = lambda full, part: full.at[idx].set(part)
-                        kept = None
-                        if c.target is not None:
-                            # Back to lam = 0: the move's target less lam of the batch.
-                            base = jnp.where(jnp.isfinite(lp), lp - lam[idx, None] * ll, -jnp.inf)
-                            kept = put(c.target, base)
-                        return (jax.tree.map(put, c.params, params), put(c.ll, ll),
-                                put(zeros, acc), put(c.log_step_scale, lss), put(izeros, count),
-                                kept)
-
-                    return run_moves
-
-                sizes = move_batch_sizes(num_filters)
-                if len(sizes) == 1:
-                    return move_some(num_filters)(None)
+                # Compaction: the filters that need a move come first, and they move in
+                # chunks of `chunk` filters, as many chunks as they fill (a loop with a traced
+                # trip count), so the cost follows the number of filters that move, not the
+                # team's size.
+                chunk = move_chunk_size(num_filters)
+                order = jnp.argsort(~do_move, stable=True)
                 count = jnp.sum(do_move.astype(jnp.int32))
-                return jax.lax.switch(_bucket_index(sizes, count),
-                                      [move_some(k) for k in sizes], None)
+
+                def run_chunk(i, out):
+                    # The last chunk is shifted to stay in range; a filter it repeats is
+                    # moved again from the same inputs and key, so with the same result.
+                    first = jnp.minimum(i * chunk, num_filters - chunk)
+                    idx = jax.lax.dynamic_slice(order, (first,), (chunk,))
+                    take = lambda v: v[idx]
+                    params, acc, lss, steps_, lp = jax.vmap(one)(
+                        key_move[idx], jax.tree.map(take, c.params), log_w[idx],
+                        jax.tree.map(take, logs), temper[idx], c.log_step_scale[idx],
+                        coeffs[idx], None if target is None else target[idx])
+                    ll = jax.vmap(batch_ll, in_axes=(0, None, 0, 0, 0, 0))(
+                        params, scenario, xy[idx], y[idx], valid[idx], incr_c[idx])
+                    put = lambda full, part: full.at[idx].set(part)
+                    o_params, o_ll, o_acc, o_lss, o_steps, o_target = out
+                    if c.target is not None:
+                        # Back to lam = 0: the move's target less lam of the batch.
+                        base = jnp.where(jnp.isfinite(lp), lp - lam[idx, None] * ll, -jnp.inf)
+                        o_target = put(o_target, base)
+                    return (jax.tree.map(put, o_params, params), put(o_ll, ll), put(o_acc, acc),
+                            put(o_lss, lss), put(o_steps, steps_), o_target)
+
+                num_chunks = (count + chunk - 1) // chunk
+                return jax.lax.fori_loop(
+                    0, num_chunks, run_chunk,
+                    (c.params, c.ll, zeros, c.log_step_scale, izeros, c.target))
 
             def skipped(_):
                 return c.params, c.ll, zeros, c.log_step_scale, izeros, c.target
@@ -934,11 +990,12 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
         add = lambda v: jnp.asarray(v)[None]
         if factor is not None:
             factor = tuple(add(f) for f in factor)
-        new, info = team_step(add(key), jax.tree.map(add, state), scenario, add(xy), add(y),
-                              add(valid), factor)
+        new, info = folded_team_step(add(key), jax.tree.map(add, state), scenario, add(xy),
+                                     add(y), add(valid), factor)
         return take(new, 0), take(info, 0)
 
-    return FilterKernel(step, team_step)
+    folded_team_step = _fold_vmapped_teams(team_step)
+    return FilterKernel(step, folded_team_step)
 
 
 def build_team_kernel(options: FilterOptions | None = None, **kwargs) -> Callable:

@@ -411,36 +411,110 @@ def test_batch_of_measurements_with_valid_mask():
         pf.update(jax.random.key(1), state, scenario, xy[:2], y[:2], jnp.array([True]))
 
 
-@pytest.mark.slow
-def test_team_kernel_equals_vmapped_kernel(x64):
-    """The team kernel is ``vmap(step)``: equal to float64 rounding (the `x64` fixture)."""
+def _linear_team(a, seed=0, particles=200, capacity=4):
     scenario = linear_scenario(sigma=0.1)
+    states = jax.vmap(lambda k: pf.init(k, scenario, particles, capacity))(
+        jax.random.split(jax.random.key(seed), a))
+    return scenario, states
+
+
+@pytest.mark.slow
+def test_team_kernel_equals_each_filter_alone(x64):
+    """A team of filters stepped together equals each filter stepped alone (its own key,
+    state and batch) to float64 rounding (the `x64` fixture): deciding the branches for
+    the whole team changes no filter's result."""
     a = 3
-    states = jax.vmap(lambda k: pf.init(k, scenario, 200, 4))(
-        jax.random.split(jax.random.key(0), a))
+    scenario, states = _linear_team(a)
     keys = jax.random.split(jax.random.key(1), a)
-    xy = jnp.array([[[1.0, 0.0]], [[2.0, 0.0]], [[0.5, 0.0]]])
-    y = jnp.array([[1.2], [2.9], [0.6]])
+    xy = jnp.array([[[1.0, 0.0]], [[2.0, 0.0]], [[0.02, 0.0]]])  # the last one barely informs
+    y = jnp.array([[1.2], [2.9], [0.01]])
     valid = jnp.ones((a, 1), bool)
-    team, tinfo = jax.jit(pf.build_team_kernel())(keys, states, scenario, xy, y, valid)
-    single, sinfo = jax.jit(jax.vmap(pf.build_kernel(), in_axes=(0, 0, None, 0, 0, 0)))(
-        keys, states, scenario, xy, y, valid)
-    assert bool(tinfo.resampled.any())
-    np.testing.assert_array_equal(tinfo.num_stages, sinfo.num_stages)
+    kernel = pf.build_kernel()
+    team, tinfo = jax.jit(kernel.team_step)(keys, states, scenario, xy, y, valid)
+    step = jax.jit(kernel.step)
+    alone = [step(keys[i], take(states, i), scenario, xy[i], y[i], valid[i]) for i in range(a)]
+    assert bool(tinfo.resampled.any()) and not bool(tinfo.resampled.all())
     assert team.belief.log_weights.dtype == jnp.float64
-    np.testing.assert_allclose(team.belief.array(), single.belief.array(), rtol=1e-10,
-                               atol=1e-10)
-    np.testing.assert_allclose(team.log_evidence, single.log_evidence, rtol=1e-10)
+    for i, (single, sinfo) in enumerate(alone):
+        assert int(tinfo.num_stages[i]) == int(sinfo.num_stages)
+        np.testing.assert_allclose(take(team, i).belief.array(), single.belief.array(),
+                                   rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(team.log_evidence[i], single.log_evidence, rtol=1e-10)
+
+
+def _team_batch(b, a, seed):
+    """``b`` teams of ``a`` filters with data that makes some of them resample."""
+    scenario, states = _linear_team(b * a, seed, particles=64)
+    states = jax.tree.map(lambda v: v.reshape(b, a, *v.shape[1:]), states)
+    keys = jax.random.split(jax.random.key(seed + 1), b * a).reshape(b, a)
+    # Every other filter's reading barely informs (a tiny design), so only some resample.
+    gain = jnp.where(jnp.arange(b * a) % 2 == 0, 0.02, jnp.linspace(0.5, 2.5, b * a))
+    xy = jnp.stack([gain, jnp.zeros(b * a)], -1).reshape(b, a, 1, 2)
+    y = (gain * jnp.linspace(0.3, 1.5, b * a)).reshape(b, a, 1)
+    return scenario, keys, states, xy, y, jnp.ones((b, a, 1), bool)
+
+
+def test_vmapped_teams_keep_their_branches(x64):
+    """``jax.vmap`` of the team kernel over a batch of teams (envs) runs them as one team:
+    each team's result equals the team stepped alone, nested ``vmap`` s (seeds x envs) fold
+    too, and the vmapped program keeps its ``cond`` s (under a plain ``vmap`` every one would
+    become a select that computes both branches for every team)."""
+    b, a = 4, 3
+    scenario, keys, states, xy, y, valid = _team_batch(b, a, seed=3)
+    team_step = pf.build_kernel().team_step
+    vmapped = jax.vmap(team_step, in_axes=(0, 0, None, 0, 0, 0))
+    got, info = jax.jit(vmapped)(keys, states, scenario, xy, y, valid)
+    assert got.belief.log_weights.shape == (b, a, 64)
+    assert bool(info.resampled.any()) and not bool(info.resampled.all())
+    alone = jax.jit(team_step)
+    for e in range(b):
+        want, want_info = alone(keys[e], take(states, e), scenario, xy[e], y[e], valid[e])
+        np.testing.assert_array_equal(info.num_stages[e], want_info.num_stages)
+        for g, w in zip(jax.tree.leaves(take(got, e)), jax.tree.leaves(want), strict=True):
+            np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-10)
+    # Seeds x envs: the same numbers through two vmaps.
+    split = lambda v: v.reshape(2, b // 2, *v.shape[1:])
+    nested = jax.jit(jax.vmap(vmapped, in_axes=(0, 0, None, 0, 0, 0)))(
+        split(keys), jax.tree.map(split, states), scenario, split(xy), split(y), split(valid))
+    for g, w in zip(jax.tree.leaves(nested[0]), jax.tree.leaves(got), strict=True):
+        np.testing.assert_allclose(g.reshape(w.shape), w, rtol=1e-10, atol=1e-10)
+    # As many branches as one team of b * a filters (a plain vmap leaves 1 of its 5).
+    conds = str(jax.make_jaxpr(vmapped)(keys, states, scenario, xy, y, valid)).count("cond[")
+    fold = lambda v: v.reshape(b * a, *v.shape[2:])
+    flat = (fold(keys), jax.tree.map(fold, states), scenario, fold(xy), fold(y), fold(valid))
+    assert conds == str(jax.make_jaxpr(team_step)(*flat)).count("cond[") > 1
+
+
+def test_vmapped_teams_broadcast_shared_inputs_and_scenarios(x64):
+    """Inputs that are not mapped (one batch of data for every team) are shared by all
+    teams; a scenario that is mapped (each team its own sensor) falls back to ordinary
+    batching, with each team's result still equal to the team stepped alone."""
+    b, a = 2, 3
+    scenario, keys, states, xy, y, valid = _team_batch(b, a, seed=5)
+    team_step = jax.jit(pf.build_kernel().team_step)
+    shared, _ = jax.vmap(team_step, in_axes=(0, 0, None, None, None, None))(
+        keys, states, scenario, xy[0], y[0], valid[0])
+    sigmas = jnp.array([0.1, 0.3])
+    scenarios = jax.vmap(lambda s: linear_scenario(sigma=s))(sigmas)
+    mapped, _ = jax.vmap(team_step)(keys, states, scenarios, xy, y, valid)
+    for e in range(b):
+        want, _ = team_step(keys[e], take(states, e), scenario, xy[0], y[0], valid[0])
+        np.testing.assert_allclose(take(shared, e).belief.array(), want.belief.array(),
+                                   rtol=1e-10, atol=1e-10)
+        want, _ = team_step(keys[e], take(states, e), linear_scenario(sigma=float(sigmas[e])),
+                            xy[e], y[e], valid[e])
+        np.testing.assert_allclose(take(mapped, e).belief.array(), want.belief.array(),
+                                   rtol=1e-10, atol=1e-10)
 
 
 @pytest.mark.slow
 def test_team_kernel_compacts_moves_without_changing_results(x64):
-    """Teams of >= 16 run moves only for the filters that need them (a gather into the
-    smallest of A/4, A/2, A); each filter's result equals the uncompacted kernel's (two
-    teams of 8) up to float64 reassociation of the differently batched programs."""
+    """A team moves only the filters that need it, gathered into chunks of
+    ``move_chunk_size(A)``; each filter's result equals the same filters stepped as two teams
+    of 8 up to float64 reassociation of the differently batched programs."""
     from infomarl.inference import decentralized as dc
 
-    assert pf.move_batch_sizes(8) == (8,) and pf.move_batch_sizes(16) == (4, 8, 16)
+    assert pf.move_chunk_size(3) == 3 and pf.move_chunk_size(96) == pf.MOVE_CHUNK
     scenario = plume_scenario()
     a, steps = 16, 6
     lanes = jnp.linspace(95.0, 35.0, a)
