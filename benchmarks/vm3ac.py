@@ -32,6 +32,8 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import math
 import sys
 import time
@@ -59,7 +61,7 @@ ALGOS = {"masac": ("masac", {}),
          "vm3ac_marginal": ("vm3ac", {"mi_bound": "marginal"})}
 MPE = "MPE_simple_spread_v3"
 MPE_STEPS, MPE_SEEDS = 40_000, 2
-SMAX_STEPS, SMAX_SEEDS = 20_000, 2
+SMAX_STEPS, SMAX_SEEDS, SMAX_EVAL_EVERY, SMAX_EVAL_EPISODES = 200_000, 3, 20_000, 100
 THROUGHPUT_SEEDS, THROUGHPUT_MIXTURES, THROUGHPUT_REPEATS = (1, 4, 8), (2, 4, 8), 3
 PRESETS_MPE_CHUNK = vm3ac.PRESETS["mpe"]["steps_per_chunk"]
 
@@ -275,63 +277,259 @@ def _throughput() -> dict:
     return out
 
 
-SMAX_RUNS = ("masac", "vm3ac_marginal")
+SMAX_RUNS = ("masac", "vm3ac", "maddpg")
+SMAX_LABELS = {"masac": "MASAC", "vm3ac": "VM3-AC", "maddpg": "MADDPG", "mappo": "MAPPO (JaxMARL)"}
 
 
-def _smax(maps=("3m", "2s3z"), runs=SMAX_RUNS) -> dict:
+def _wilson(wins: int, n: int) -> list[float]:
+    """95 % Wilson interval of a binomial proportion."""
+    if n == 0:
+        return [float("nan")] * 2
+    z, p = 1.96, wins / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [centre - half, centre + half]
+
+
+def _win_rates(policy, env, seeds: int, episodes: int, key) -> dict:
+    """Deterministic win rate of every seed's policy (argmax actions; VM3-AC at its ``z*``):
+    ``episodes`` evaluation episodes per seed."""
+    per_seed, wins = [], 0
+    for s, k in enumerate(jax.random.split(key, seeds)):
+        res = vm3ac.evaluate_episodes(k, take(policy, s), env, episodes, mode="best",
+                                      max_steps=env.max_steps + 5)
+        w = int(np.sum(np.asarray(res.won)))
+        per_seed.append(w / episodes)
+        wins += w
+    return {"win_rate": wins / (episodes * seeds), "win_rate_ci95": _wilson(wins, episodes * seeds),
+            "per_seed": per_seed, "seed_ci95": _ci95(per_seed)}
+
+
+def _smax_run(name: str, env, steps: int, seeds: int, eval_every: int, episodes: int,
+              desc: str, overrides: dict | None = None) -> dict:
+    """One learner on one map: deterministic win-rate curves against env steps and against
+    training wall time (evaluations excluded from the wall time); ``overrides``: fields of
+    the ``smax`` preset to change (the tuning runs)."""
+    from tqdm.auto import tqdm
+
+    cfg = vm3ac.preset("smax", name, **{"total_steps": steps, **(overrides or {})})
+    trainer = vm3ac.make_trainer(cfg, env)
+    init = jax.jit(jax.vmap(trainer.init))
+    chunk = jax.jit(jax.vmap(trainer.chunk))
+    finalize = jax.jit(jax.vmap(trainer.finalize))
+    per_chunk = cfg.steps_per_chunk_total
+    every = max(1, eval_every // per_chunk)
+    t0 = time.perf_counter()
+    state = init(jax.random.split(jax.random.key(0), seeds))
+    jax.block_until_ready(state)
+    wall = time.perf_counter() - t0  # training wall time, compilation included
+    compile_s = None
+    curve = []
+    for c in tqdm(range(trainer.num_chunks), desc=desc, unit="chunk", mininterval=30):
+        t1 = time.perf_counter()
+        state, m = chunk(state)
+        m = jax.device_get(m)
+        dt = time.perf_counter() - t1
+        wall += dt
+        if compile_s is None:
+            compile_s = wall
+        if (c + 1) % every == 0 or c + 1 == trainer.num_chunks:
+            t2 = time.perf_counter()
+            fin = finalize(state)
+            wall += time.perf_counter() - t2  # choosing z* is part of the run
+            point = {"env_steps": int((c + 1) * per_chunk), "wall_s": wall,
+                     **_win_rates(fin.params.policy, env, seeds, episodes,
+                                  jax.random.key(1000 + c)),
+                     "train_win_rate": [None if not np.isfinite(x) else float(x)
+                                        for x in np.asarray(m["win_rate"])]}
+            for k in ("mi_actions", "mi_latent", "mi_bound", "alpha", "entropy"):
+                point[k] = [None if not np.isfinite(x) else float(x) for x in np.asarray(m[k])]
+            curve.append(point)
+            print(f"{desc}: {point['env_steps']} steps, {wall:.0f} s, win rate "
+                  f"{point['win_rate']:.3f} {np.round(point['per_seed'], 2).tolist()}",
+                  file=sys.stderr, flush=True)
+    run_s = wall - compile_s
+    trained = (trainer.num_chunks - 1) * per_chunk
+    return {"config": cfg.to_dict(), "seeds": seeds, "env_steps_per_seed": trainer.num_chunks
+            * per_chunk, "eval_episodes_per_seed": episodes, "compile_and_first_chunk_s":
+            compile_s, "train_s": wall, "wall_s_per_1e6_env_steps_per_seed":
+            1e6 * run_s / trained if trained else None, "curve": curve}
+
+
+def _smax(maps=("3m", "2s3z", "5m_vs_6m"), runs=SMAX_RUNS, *, steps=SMAX_STEPS,
+          seeds=SMAX_SEEDS, eval_every=SMAX_EVAL_EVERY, episodes=SMAX_EVAL_EPISODES,
+          out_path=None) -> dict:
+    """Every learner on every map (see the module docstring). With ``out_path`` the results
+    are merged into that JSON file after each run, and runs already there (same steps and
+    seeds) are skipped: a sweep can be split over several processes."""
     from infomarl.experiments.train import make_env
 
-    out = {"env_steps_per_seed": SMAX_STEPS, "seeds": SMAX_SEEDS}
+    done = {}
+    if out_path is not None and Path(out_path).exists():
+        done = json.loads(Path(out_path).read_text())
+    out = {"env_steps_per_seed": steps, "seeds": seeds, "eval_every": eval_every,
+           "eval_episodes_per_seed": episodes, **{k: v for k, v in done.items()
+                                                  if isinstance(v, dict)}}
     for map_name in maps:
         env = make_env(f"smax:{map_name}")
-        res = {}
+        res = dict(out.get(map_name, {}))
         for name in runs:
-            algorithm, extra = ALGOS[name]
-            cfg = vm3ac.preset("smax", algorithm, total_steps=SMAX_STEPS,
-                               buffer_size=SMAX_STEPS, learning_starts=2_000, **extra)
-            state, rows, timing = _train_timed(cfg, env, SMAX_SEEDS)
-            res[name] = {**timing, **_evaluate(state, env, SMAX_SEEDS, 32, ("best",)),
-                         "last_chunk_train_win_rate": [float(x) for x in rows[-1]["win_rate"]]}
+            old = res.get(name)
+            if old and old.get("env_steps_per_seed", 0) >= steps and old.get("seeds") == seeds:
+                continue
+            res[name] = _smax_run(name, env, steps, seeds, eval_every, episodes,
+                                  f"{map_name} {name}")
+            out[map_name] = res
+            if out_path is not None:
+                Path(out_path).parent.mkdir(parents=True, exist_ok=True)
+                Path(out_path).write_text(json.dumps(out))
         out[map_name] = res
     return out
 
 
+def plot_smax(smax: dict, path, peer: dict | None = None) -> None:
+    """Deterministic win rate against env steps and against training wall time, one row per
+    map: the mean over seeds (line) and the seeds' range (band); a peer's points (e.g.
+    JaxMARL's MAPPO, its training-episode win rate) as markers."""
+    import matplotlib.pyplot as plt
+
+    maps = [m for m, v in smax.items() if isinstance(v, dict) and any(
+        isinstance(r, dict) and "curve" in r for r in v.values())]
+    fig, axes = plt.subplots(len(maps), 2, figsize=(10, 3.2 * len(maps)), squeeze=False,
+                             layout="constrained")
+    for row, map_name in zip(axes, maps, strict=True):
+        for i, (name, r) in enumerate(smax[map_name].items()):
+            if not isinstance(r, dict) or "curve" not in r:
+                continue
+            x = np.asarray([p["env_steps"] for p in r["curve"]], float)
+            w = np.asarray([p["wall_s"] for p in r["curve"]], float)
+            y = np.asarray([p["per_seed"] for p in r["curve"]], float)
+            for ax, xs in ((row[0], x), (row[1], w)):
+                ax.plot(xs, y.mean(1), color=f"C{i}", lw=2,
+                        label=f"{SMAX_LABELS.get(name, name)} ({y.shape[1]} seeds)")
+                ax.fill_between(xs, y.min(1), y.max(1), color=f"C{i}", alpha=0.2, lw=0)
+        for p in (peer or {}).get(map_name, []):
+            row[0].plot(p["env_steps"], p["win_rate"], "k*", ms=10)
+            row[1].plot(p["wall_s"], p["win_rate"], "k*", ms=10,
+                        label=SMAX_LABELS["mappo"] + " (training episodes)")
+        row[0].set(xlabel="env steps per seed", ylabel="win rate (deterministic)",
+                   title=f"SMAX {map_name}", ylim=(-0.02, 1.02))
+        row[1].set(xlabel="training wall time (s), all seeds together, shared 2-core CPU",
+                   ylim=(-0.02, 1.02), title=f"SMAX {map_name}")
+        for ax in row:
+            ax.grid(alpha=0.3)
+        row[1].legend(fontsize=7, loc="lower right")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _marginal_update_ms(cfg, env, updates: tuple[int, int]) -> dict:
+    """Env steps/s at ``cfg`` and the wall time of one update measured as the difference of
+    two chunk times (``updates`` per iteration each) over their extra updates: what an update
+    adds to a chunk, env stepping and replay writes cancelled (1 seed)."""
+    lo = _chunk_throughput(dataclasses.replace(cfg, updates_per_step=updates[0]), env, 1)
+    hi = _chunk_throughput(dataclasses.replace(cfg, updates_per_step=updates[1]), env, 1)
+    t_lo, t_hi = (float(np.median(r["chunk_s"])) for r in (lo, hi))
+    extra = (updates[1] - updates[0]) * cfg.steps_per_chunk
+    return {"env_steps_per_s_at_preset": (lo if updates[0] == cfg.updates_per_step
+                                          else hi)["env_steps_per_s"],
+            "ms_per_update": 1e3 * (t_hi - t_lo) / extra,
+            "chunk_s": {str(updates[0]): lo["chunk_s"], str(updates[1]): hi["chunk_s"]}}
+
+
+def _smax_throughput(maps=("3m", "2s3z"), runs=SMAX_RUNS, rounds: int = 2) -> dict:
+    """Env steps/s with updates at the ``smax`` preset, and the time per update (the
+    difference of chunks with the preset's updates per iteration and 2 more), MASAC,
+    VM3-AC and MADDPG alternating ``rounds`` times on each map (1 seed; learning on from
+    the second chunk)."""
+    from infomarl.experiments.train import make_env
+
+    out = {"rounds": rounds}
+    for map_name in maps:
+        env = make_env(f"smax:{map_name}")
+        res = {name: [] for name in runs}
+        for _ in range(rounds):
+            for name in runs:
+                cfg = vm3ac.preset("smax", name, total_steps=10**7, buffer_size=50_000,
+                                   learning_starts=vm3ac.PRESETS["smax"]["num_envs"]
+                                   * vm3ac.PRESETS["smax"]["steps_per_chunk"])
+                u = cfg.updates_per_step
+                res[name].append(_marginal_update_ms(cfg, env, (u, u + 2)))
+                print(map_name, name, {k: v for k, v in res[name][-1].items() if k != "chunk_s"},
+                      file=sys.stderr, flush=True)
+        summary = {}
+        for name in runs:
+            rows = res[name]
+            summary[name] = {"env_steps_per_s": [r["env_steps_per_s_at_preset"] for r in rows],
+                             "ms_per_update": [r["ms_per_update"] for r in rows], "rounds": rows}
+        for name in runs:
+            if name != "masac" and "masac" in summary:
+                summary[f"{name}_over_masac_time_per_update"] = [
+                    a / b for a, b in zip(summary[name]["ms_per_update"],
+                                          summary["masac"]["ms_per_update"], strict=True)]
+        out[map_name] = summary
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
-    global MPE_STEPS, MPE_SEEDS, SMAX_STEPS
+    global MPE_STEPS, MPE_SEEDS
     parser = argparse.ArgumentParser(prog="python -m benchmarks.vm3ac")
-    parser.add_argument("--parts", default="matrix,mpe,smax,throughput")
+    parser.add_argument("--parts", default="matrix,mpe,smax,throughput,smax_throughput")
     parser.add_argument("--mpe-steps", type=int, default=MPE_STEPS)
     parser.add_argument("--mpe-seeds", type=int, default=MPE_SEEDS)
     parser.add_argument("--mpe-runs", default=",".join(MPE_DEFAULT_RUNS),
                         help=f"comma-separated, of {', '.join(MPE_RUNS)}")
-    parser.add_argument("--smax-steps", type=int, default=SMAX_STEPS)
-    parser.add_argument("--smax-maps", default="3m,2s3z")
+    parser.add_argument("--smax-steps", type=int, default=SMAX_STEPS,
+                        help="env steps per seed of each SMAX run")
+    parser.add_argument("--smax-seeds", type=int, default=SMAX_SEEDS)
+    parser.add_argument("--smax-maps", default="3m,2s3z,5m_vs_6m")
     parser.add_argument("--smax-runs", default=",".join(SMAX_RUNS),
                         help=f"comma-separated, of {', '.join(SMAX_RUNS)}")
+    parser.add_argument("--smax-eval-every", type=int, default=SMAX_EVAL_EVERY,
+                        help="env steps per seed between two evaluations")
+    parser.add_argument("--smax-eval-episodes", type=int, default=SMAX_EVAL_EPISODES,
+                        help="evaluation episodes per point and seed")
+    parser.add_argument("--smax-out", default="benchmarks/out/vm3ac_smax.json",
+                        help="the SMAX results, merged after each run (runs already there "
+                             "are skipped)")
+    parser.add_argument("--smax-peer", default=None,
+                        help="a JSON file {map: [{env_steps, wall_s, win_rate}, ...]} of a "
+                             "peer learner run in the same session (JaxMARL's MAPPO), drawn "
+                             "on the SMAX figure")
+    parser.add_argument("--throughput-maps", default="3m,2s3z")
     args = parser.parse_args(argv or [])
     unknown = set(args.mpe_runs.split(",")) - set(MPE_RUNS)
     if unknown:
         parser.error(f"--mpe-runs: unknown {sorted(unknown)}; choose from {list(MPE_RUNS)}")
-    MPE_STEPS, MPE_SEEDS, SMAX_STEPS = args.mpe_steps, args.mpe_seeds, args.smax_steps
+    MPE_STEPS, MPE_SEEDS = args.mpe_steps, args.mpe_seeds
     parts = args.parts.split(",")
     figures = {"device": jax.devices()[0].device_kind, "seeds_matrix": SEEDS}
     start = time.perf_counter()
+    out = Path("benchmarks/out")
     if "matrix" in parts:
         figures["matrix"] = {name: _matrix(name) for name in ALGOS}
     if "mpe" in parts:
         figures["mpe"] = _mpe(tuple(args.mpe_runs.split(",")))
-        out = Path("benchmarks/out")
         out.mkdir(parents=True, exist_ok=True)
         plot_mpe(figures["mpe"], out / "vm3ac_mpe.png")
         figures["mpe"]["figure"] = str(out / "vm3ac_mpe.png")
+    runs = tuple(args.smax_runs.split(","))
+    if set(runs) - set(SMAX_RUNS):
+        parser.error(f"--smax-runs: unknown {sorted(set(runs) - set(SMAX_RUNS))}; choose "
+                     f"from {list(SMAX_RUNS)}")
     if "smax" in parts:
-        runs = tuple(args.smax_runs.split(","))
-        if set(runs) - set(SMAX_RUNS):
-            parser.error(f"--smax-runs: unknown {sorted(set(runs) - set(SMAX_RUNS))}; choose "
-                         f"from {list(SMAX_RUNS)}")
-        figures["smax"] = _smax(tuple(args.smax_maps.split(",")), runs)
+        figures["smax"] = _smax(tuple(args.smax_maps.split(",")), runs, steps=args.smax_steps,
+                                seeds=args.smax_seeds, eval_every=args.smax_eval_every,
+                                episodes=args.smax_eval_episodes, out_path=args.smax_out)
+        peer = json.loads(Path(args.smax_peer).read_text()) if args.smax_peer else None
+        out.mkdir(parents=True, exist_ok=True)
+        plot_smax(figures["smax"], out / "vm3ac_smax.png", peer)
+        figures["smax"]["figure"] = str(out / "vm3ac_smax.png")
     if "throughput" in parts:
         figures["throughput"] = _throughput()
+    if "smax_throughput" in parts:
+        figures["smax_throughput"] = _smax_throughput(tuple(args.throughput_maps.split(",")),
+                                                      runs)
     figures["total_s"] = time.perf_counter() - start
     emit("vm3ac", figures)
 

@@ -54,10 +54,11 @@ def build_parser() -> argparse.ArgumentParser:
                 "jaxmarl:MPE_simple_spread_v3) or pettingzoo:MODULE (e.g. "
                 "pettingzoo:mpe2.simple_spread_v4)")
     tr = sub.add_parser(
-        "train", help="train VM3-AC or its MASAC baseline on an env, over several seeds",
+        "train", help="train VM3-AC, or its MASAC / MADDPG baselines, on an env, over several "
+                      "seeds",
         description="Trains with a progress bar; writes OUT/checkpoint.{eqx,json} (resumable "
                     "state), OUT/policy.{eqx,json}, OUT/learning_curve.png and OUT/train.json.")
-    tr.add_argument("algorithm", choices=("vm3ac", "masac", "hybrid"),
+    tr.add_argument("algorithm", choices=("vm3ac", "masac", "maddpg", "hybrid"),
                     help="the learner, or hybrid: the high-level decision layer over the "
                          "information heuristic (HybridPlumeSearch), trained with --algo")
     tr.add_argument("--env", default=None, help=env_help + " (not with hybrid)")
@@ -335,6 +336,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{summary['algorithm']} on {summary['env']}: {summary['env_steps_per_seed']} "
               f"steps per seed, final mean per-agent return per seed [{shown}], "
               f"{summary['seconds']:.1f} s")
+        if "final_win_rate_per_seed" in summary:
+            wins = ", ".join("-" if w is None else f"{w:.3f}"
+                             for w in summary["final_win_rate_per_seed"])
+            print(f"win rate of the last chunk's training episodes per seed [{wins}] "
+                  f"(`infomarl evaluate` for the deterministic policy's)")
         print(f"wrote {summary['figure']} and {summary['checkpoint']}")
         return 0
     if args.command == "evaluate":
@@ -360,7 +366,10 @@ def main(argv: list[str] | None = None) -> int:
               f"per-agent return {summary['mean_return']:.3f}, 95% interval {interval}, "
               f"{summary['episodes']} episodes")
         if "win_rate" in summary:
-            print(f"win rate {summary['win_rate']:.3f}")
+            lo, hi = summary["win_rate_ci95"]
+            per_seed = ", ".join(f"{w:.3f}" for w in summary["per_seed_win_rate"])
+            print(f"win rate {summary['win_rate']:.3f}, 95% interval [{lo:.3f}, {hi:.3f}] "
+                  f"(Wilson), per seed [{per_seed}]")
         from pathlib import Path
 
         print(f"wrote {Path(args.out) / 'evaluation.json'}")

@@ -231,8 +231,23 @@ def plot_localization(path, *, bounds, runs: dict, track_policy: str, particles,
     return path
 
 
+def _seed_band(ax, steps, values, label: str) -> None:
+    """The mean over seeds and its range (min to max), skipping NaN columns."""
+    steps = np.asarray(steps, float)
+    r = np.atleast_2d(np.asarray(values, float))
+    ok = np.any(np.isfinite(r), axis=0)
+    if not ok.any():
+        return
+    with np.errstate(all="ignore"):
+        mean = np.nanmean(r[:, ok], axis=0)
+        lo, hi = np.nanmin(r[:, ok], axis=0), np.nanmax(r[:, ok], axis=0)
+    line, = ax.plot(steps[ok], mean, label=f"{label} (mean of {r.shape[0]} seeds)")
+    ax.fill_between(steps[ok], lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+
+
 def plot_learning_curves(path: str | Path, curves: dict, *, title: str = "",
-                         ylabel: str = "mean per-agent episode return") -> Path:
+                         ylabel: str = "mean per-agent episode return",
+                         win_rates: dict | None = None) -> Path:
     """Learning curves: the mean over seeds and the range (min to max) over seeds.
 
     Args:
@@ -241,29 +256,32 @@ def plot_learning_curves(path: str | Path, curves: dict, *, title: str = "",
             interval) are skipped.
         title: figure title.
         ylabel: y-axis label.
+        win_rates: ``{label: (steps[T], rates[S, T])}`` (SMAX: the share of episodes won),
+            drawn in a second panel; ``None``: one panel.
 
     Returns:
         the path written.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig, ax = new_figure(figsize=(6, 4))
+    fig, axes = new_figure(1, 2 if win_rates else 1, figsize=(11 if win_rates else 6, 4),
+                           squeeze=False)
+    ax = axes[0, 0]
     for label, (steps, returns) in curves.items():
-        steps = np.asarray(steps, float)
-        r = np.atleast_2d(np.asarray(returns, float))
-        ok = np.any(np.isfinite(r), axis=0)
-        if not ok.any():
-            continue
-        with np.errstate(all="ignore"):
-            mean = np.nanmean(r[:, ok], axis=0)
-            lo, hi = np.nanmin(r[:, ok], axis=0), np.nanmax(r[:, ok], axis=0)
-        line, = ax.plot(steps[ok], mean, label=f"{label} (mean of {r.shape[0]} seeds)")
-        ax.fill_between(steps[ok], lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+        _seed_band(ax, steps, returns, label)
     ax.set_xlabel("environment steps (per seed)")
     ax.set_ylabel(ylabel)
     ax.set_title(title + ("\n" if title else "") + "band: min-max over seeds", fontsize=9)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
+    if win_rates:
+        ax = axes[0, 1]
+        for label, (steps, rates) in win_rates.items():
+            _seed_band(ax, steps, rates, label)
+        ax.set(xlabel="environment steps (per seed)", ylabel="win rate", ylim=(-0.02, 1.02))
+        ax.set_title("share of the training episodes won in each chunk", fontsize=9)
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     return path

@@ -34,7 +34,7 @@ __all__ = ["ALGORITHMS", "TrainRunConfig", "make_env", "env_family", "learner_co
            "train_env", "run_train", "load_policy", "evaluate_env", "run_evaluate",
            "checkpoint_paths", "SMAX_MAPS"]
 
-ALGORITHMS = ("vm3ac", "masac")
+ALGORITHMS = ("vm3ac", "masac", "maddpg")
 SMAX_MAPS = ("3m", "2s3z", "3s5z", "8m", "5m_vs_6m", "3s_vs_5z", "6h_vs_8z", "10m_vs_11m",
              "25m", "27m_vs_30m", "3s5z_vs_3s6z")
 
@@ -147,6 +147,12 @@ def learner_config(algorithm: str, env_name: str, env, total_steps: int,
 
         if algorithm == "vm3ac":
             base.update(VM3AC_EXTRAS[family])
+        elif algorithm == "maddpg":
+            from infomarl.policies.maddpg import MADDPG_EXTRAS
+
+            base.update(MADDPG_EXTRAS[family])
+    if algorithm == "maddpg":
+        base.pop("learn_alpha", None)
     base["total_steps"] = int(total_steps)
     if callable(getattr(env, "vectorize", None)):
         base["num_envs"] = 1
@@ -159,6 +165,10 @@ def learner_config(algorithm: str, env_name: str, env, total_steps: int,
     if "hidden" in base:
         base["hidden"] = tuple(base["hidden"])
     try:
+        if algorithm == "maddpg":
+            from infomarl.policies.maddpg import maddpg_config
+
+            return maddpg_config(**base)
         return vm3ac.masac_config(**base) if algorithm == "masac" else vm3ac.VM3ACConfig(**base)
     except TypeError as err:
         raise ValueError(f"bad learner option: {err}") from err
@@ -357,12 +367,13 @@ def train_env(env, config: vm3ac.VM3ACConfig, *, out, seeds: int = 1, seed: int 
                "final_mean_return_per_seed": last_finite(returns), "seconds": seconds,
                "resumed_from_chunk": start_chunk, "config": config.to_dict(),
                "checkpoint": str(pol) + ".json", "history": history}
+    win_curves = None
     if history and "win_rate" in history[0]:
         wins = series("win_rate")
         summary["final_win_rate_per_seed"] = last_finite(wins)
-        curves = {f"{algorithm} return": (steps, returns)}
+        win_curves = {algorithm: (steps, wins)}
     figure = plot_learning_curves(out / "learning_curve.png", curves,
-                                  title=f"{algorithm} on {env_name}")
+                                  title=f"{algorithm} on {env_name}", win_rates=win_curves)
     summary["figure"] = str(figure)
     (out / "train.json").write_text(json.dumps(summary, indent=1))
     return summary
@@ -460,7 +471,7 @@ def evaluate_env(checkpoint, env, *, episodes: int = 100, mode: str = "zero", se
     for s, k in enumerate(jax.random.split(jax.random.key(seed), seeds)):
         one = take(policy, s)
         one = vm3ac.Policy(one.actors, one.best_z, one.has_best, spec.agents, one.discrete,
-                           one.latent, one.z_size, one.low, one.high)
+                           one.latent, one.z_size, one.low, one.high, one.shared, one.history)
         res = vm3ac.evaluate_episodes(k, one, env, episodes, mode=mode)
         returns.append(np.asarray(res.returns))
         wins.append(np.asarray(res.won))

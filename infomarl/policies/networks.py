@@ -16,11 +16,12 @@ from infomarl._validation import check_positive_int
 from infomarl.types import Array, PRNGKey
 
 __all__ = ["mlp", "mlp_at_slot_options", "Actor", "Critic", "VariationalQ", "LOG_STD_MIN",
-           "LOG_STD_MAX", "LATENT_INPUTS"]
+           "LOG_STD_MAX", "LATENT_INPUTS", "ACTION_INPUTS"]
 
 LOG_STD_MIN = -5.0
 LOG_STD_MAX = 2.0
 LATENT_INPUTS = ("concat", "bilinear")
+ACTION_INPUTS = ("first", "late")
 
 
 class _ReLU(eqx.Module):
@@ -235,6 +236,51 @@ class Actor(eqx.Module):
         return self.head(self.features(obs), z)
 
 
+class _StateActionNet(eqx.Module):
+    """An MLP of ``(state, actions)`` whose actions enter at the first layer (``"first"``) or
+    after one state-only layer (``"late"``, as in DDPG's critic): ``head([relu(trunk(s)),
+    a])``. Late, the variants of :func:`mlp_at_slot_options` (one agent's option changed)
+    cost only the layers after the action enters, and the state layer runs once."""
+
+    net: eqx.nn.MLP
+    trunk: eqx.nn.Linear | None
+    action_input: str = eqx.field(static=True)
+
+    def __init__(self, state_dim: int, action_size: int, out_size: int,
+                 hidden: tuple[int, ...], action_input: str, key: PRNGKey):
+        if action_input not in ACTION_INPUTS:
+            raise ValueError(f"unknown `action_input` {action_input!r}; choose from "
+                             f"{ACTION_INPUTS}")
+        self.action_input = action_input
+        if action_input == "first":
+            self.net = mlp(state_dim + action_size, out_size, hidden, key=key)
+            self.trunk = None
+            return
+        width, layers = _widths(hidden)
+        if layers < 2:
+            raise ValueError(f"`action_input='late'` needs at least two hidden layers (one "
+                             f"before the actions enter), got {tuple(hidden)}")
+        key_trunk, key_net = jax.random.split(key)
+        self.trunk = eqx.nn.Linear(int(state_dim), width, key=key_trunk)
+        self.net = mlp(width + action_size, out_size, (width,) * (layers - 1), key=key_net)
+
+    def _input(self, state: Array, actions: Array) -> Array:
+        state = jnp.ravel(state)
+        if self.trunk is not None:
+            state = jax.nn.relu(self.trunk(state))
+        return jnp.concatenate([state, jnp.ravel(actions)])
+
+    def __call__(self, state: Array, actions: Array) -> Array:
+        return self.net(self._input(state, actions))
+
+    def at_slot_options(self, state: Array, actions: Array) -> Array:
+        """``[N, n, out]`` at every variant of ``actions [N, n]`` with slot ``s`` set to
+        option ``c`` (see :func:`mlp_at_slot_options`)."""
+        n, k = actions.shape
+        x = self._input(state, actions)
+        return mlp_at_slot_options(self.net, x, x.shape[0] - n * k, n, k)
+
+
 class Critic(eqx.Module):
     """Centralized soft Q-function ``Q(s, a)``: global state and every agent's action.
 
@@ -243,27 +289,37 @@ class Critic(eqx.Module):
         joint_action_dim: length of the joint action encoding (one-hot or ``[-1, 1]`` actions
             of all agents, concatenated).
         hidden: hidden widths.
+        action_input: ``"first"`` (default: ``[s, a]`` is the MLP's input) or ``"late"``
+            (the actions join after one state-only layer; needs two hidden layers or more),
+            keyword-only.
         key: initialisation key.
 
     ``critic(s[state_dim], a[joint_action_dim])`` is a scalar.
+
+    Raises:
+        ValueError: an unknown ``action_input``, or ``"late"`` with one hidden layer.
     """
 
-    net: eqx.nn.MLP
+    body: _StateActionNet
 
     def __init__(self, state_dim: int, joint_action_dim: int, hidden: tuple[int, ...] = (64, 64),
-                 *, key: PRNGKey):
-        self.net = mlp(state_dim + joint_action_dim, 1, hidden, key=key)
+                 *, action_input: str = "first", key: PRNGKey):
+        self.body = _StateActionNet(state_dim, joint_action_dim, 1, hidden, action_input, key)
+
+    @property
+    def net(self) -> eqx.nn.MLP:
+        """The MLP that reads the actions (the whole network for ``"first"``)."""
+        return self.body.net
 
     def __call__(self, state: Array, actions: Array) -> Array:
-        return self.net(jnp.concatenate([jnp.ravel(state), jnp.ravel(actions)]))[0]
+        return self.body(state, actions)[0]
 
     def at_own_options(self, state: Array, onehot: Array) -> Array:
         """``[N, n]`` values with agent ``j`` playing option ``c`` and the others their options
         in ``onehot [N, n]``: ``critic(state, onehot with row j = e_c)`` at every ``(j, c)``,
-        with one first-layer pass (:func:`mlp_at_slot_options`)."""
-        n, k = onehot.shape
-        x = jnp.concatenate([jnp.ravel(state), jnp.ravel(onehot)])
-        return mlp_at_slot_options(self.net, x, x.shape[0] - n * k, n, k)[..., 0]
+        with one pass of the layers before the actions' slots change
+        (:func:`mlp_at_slot_options`)."""
+        return self.body.at_slot_options(state, onehot)[..., 0]
 
 
 class VariationalQ(eqx.Module):
@@ -276,6 +332,7 @@ class VariationalQ(eqx.Module):
         discrete: categorical over ``a^j`` (``True``) or a Gaussian over agent ``j``'s
             pre-tanh action (``False``).
         hidden: hidden widths.
+        action_input: ``"first"`` or ``"late"`` (see :class:`Critic`), keyword-only.
         key: initialisation key.
 
     ``q(s[state_dim], rest[N * action_dim])``, with ``rest`` the joint action encoding
@@ -283,27 +340,32 @@ class VariationalQ(eqx.Module):
     ``(mean[d], log_std[d])``.
     """
 
-    net: eqx.nn.MLP
+    body: _StateActionNet
     action_dim: int = eqx.field(static=True)
     discrete: bool = eqx.field(static=True)
 
     def __init__(self, state_dim: int, num_agents: int, action_dim: int, discrete: bool,
-                 hidden: tuple[int, ...] = (64, 64), *, key: PRNGKey):
+                 hidden: tuple[int, ...] = (64, 64), *, action_input: str = "first",
+                 key: PRNGKey):
         self.action_dim, self.discrete = int(action_dim), bool(discrete)
         out = self.action_dim if self.discrete else 2 * self.action_dim
-        self.net = mlp(state_dim + int(num_agents) * self.action_dim, out, hidden, key=key)
+        self.body = _StateActionNet(state_dim, int(num_agents) * self.action_dim, out, hidden,
+                                    action_input, key)
+
+    @property
+    def net(self) -> eqx.nn.MLP:
+        """The MLP that reads the actions (the whole network for ``"first"``)."""
+        return self.body.net
 
     def __call__(self, state: Array, rest: Array):
-        out = self.net(jnp.concatenate([jnp.ravel(state), jnp.ravel(rest)]))
+        out = self.body(state, rest)
         if self.discrete:
             return out
         return _gaussian_head(out, self.action_dim)
 
     def at_slot_options(self, state: Array, rest: Array) -> Array:
         """Discrete ``q``: logits ``[N, n, n]`` at every variant of ``rest [N, n]`` with slot
-        ``s`` set to option ``c`` (entry ``[s, c]``), with one first-layer pass
-        (:func:`mlp_at_slot_options`). The variant of the own (zeroed) slot is not an input
-        ``q`` is ever given; the caller ignores it."""
-        n, k = rest.shape
-        x = jnp.concatenate([jnp.ravel(state), jnp.ravel(rest)])
-        return mlp_at_slot_options(self.net, x, x.shape[0] - n * k, n, k)
+        ``s`` set to option ``c`` (entry ``[s, c]``), with one pass of the layers before the
+        slots change (:func:`mlp_at_slot_options`). The variant of the own (zeroed) slot is
+        not an input ``q`` is ever given; the caller ignores it."""
+        return self.body.at_slot_options(state, rest)

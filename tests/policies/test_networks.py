@@ -65,18 +65,22 @@ def test_critic_and_variational_q(key):
     assert mean.shape == log_std.shape == (2,)
 
 
-def test_slot_options_equal_one_call_per_variant(key, x64):
+@pytest.mark.parametrize("action_input", ["first", "late"])
+def test_slot_options_equal_one_call_per_variant(key, x64, action_input):
     """Every agent's every option with the others held: the one-first-layer evaluation gives
     the values of one network call per variant (float64, so only the summation order of the
-    first layer differs: 1e-12)."""
+    first layer differs: 1e-12), with the actions in the first layer or after the state
+    layer."""
     num_agents, k, state_dim = 3, 4, 5
     state = jax.random.normal(key, (state_dim,))
     onehot = jax.nn.one_hot(jnp.array([1, 0, 3]), k)
-    critic = Critic(state_dim, num_agents * k, (8, 8), key=jax.random.key(1))
+    critic = Critic(state_dim, num_agents * k, (8, 8), action_input=action_input,
+                    key=jax.random.key(1))
     want = [[critic(state, onehot.at[j].set(jax.nn.one_hot(c, k))) for c in range(k)]
             for j in range(num_agents)]
     np.testing.assert_allclose(critic.at_own_options(state, onehot), want, rtol=0, atol=1e-12)
-    q = VariationalQ(state_dim, num_agents, k, True, (8,), key=jax.random.key(2))
+    q = VariationalQ(state_dim, num_agents, k, True, (8,) * (1 + (action_input == "late")),
+                     action_input=action_input, key=jax.random.key(2))
     rest = onehot.at[1].set(0.0)  # agent 1's input: its own slot zeroed
     want = [[q(state, rest.at[j].set(jax.nn.one_hot(c, k))) for c in range(k)]
             for j in range(num_agents)]
@@ -88,6 +92,42 @@ def test_slot_options_equal_one_call_per_variant(key, x64):
     assert got.shape == (2, 3, 2)
     np.testing.assert_allclose(got[1, 2], net(x.at[5:8].set(jnp.array([0.0, 0.0, 1.0]))),
                                atol=1e-12)
+
+
+def test_late_action_input(key):
+    """``action_input="late"``: one state layer, then an MLP of ``[relu(trunk(s)), a]`` (by
+    hand); the first-layer form keeps its initialisation; bad options are refused."""
+    critic = Critic(4, 6, (8, 8), action_input="late", key=key)
+    s, a = jnp.array([0.5, -1.0, 2.0, 0.1]), jnp.arange(6.0) / 6
+    h = jax.nn.relu(critic.body.trunk.weight @ s + critic.body.trunk.bias)
+    l0, l1 = critic.net.layers
+    want = l1.weight @ jax.nn.relu(l0.weight @ jnp.concatenate([h, a]) + l0.bias) + l1.bias
+    np.testing.assert_allclose(critic(s, a), want[0], rtol=1e-5, atol=1e-6)
+    assert critic.net.in_size == 8 + 6 and critic.net.depth == 1
+    first = Critic(4, 6, (8, 8), key=key)
+    ref = mlp(10, 1, (8, 8), key=key)
+    for x, y in zip(jax.tree.leaves(first), jax.tree.leaves(ref), strict=True):
+        np.testing.assert_array_equal(x, y)
+    with pytest.raises(ValueError, match="two hidden layers"):
+        Critic(4, 6, (8,), action_input="late", key=key)
+    with pytest.raises(ValueError, match="action_input"):
+        VariationalQ(4, 2, 3, True, (8, 8), action_input="middle", key=key)
+
+
+def test_shared_actor_reads_the_agent_index(key):
+    """``shared=True``: one actor for every agent, each observation followed by the agent's
+    one-hot index (by hand); ``obs_dim`` excludes the index and counts the frames."""
+    spec = EnvSpec(("agent_0", "agent_1", "agent_2"), 2, 6, False, True, 4)
+    pol = init_policy(key, spec, 0, "gaussian", (8,), shared=True, history=3)
+    assert pol.obs_dim == 6 and pol.frame_dim == 2 and pol.actors.in_size == 9
+    obs = jax.random.normal(key, (3, 6))
+    want = jnp.stack([pol.actors(jnp.concatenate([obs[i], jnp.eye(3)[i]]), jnp.zeros(0))
+                      for i in range(3)])
+    np.testing.assert_allclose(pol.dist(obs, jnp.zeros(0)), want, rtol=1e-6, atol=1e-6)
+    # Agents with the same observation act differently through their index.
+    same = jnp.broadcast_to(obs[0], (3, 6))
+    logits = pol.dist(same, jnp.zeros(0))
+    assert not jnp.allclose(logits[0], logits[1])
 
 
 @pytest.mark.slow

@@ -8,6 +8,7 @@ import math
 
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -281,6 +282,47 @@ def test_reward_weight_zero_leaves_the_critic_out(disc, cont, discrete):
     assert np.isclose(loss(params.critics, reward_weight=0.0), loss(zeroed), rtol=1e-6)
     assert np.isclose(loss(params.critics, reward_weight=1.0), loss(params.critics))
     assert not np.isclose(loss(params.critics), loss(zeroed))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("bound", ["paper", "marginal"])
+def test_score_function_cross_terms_have_the_exact_gradient_in_expectation(disc, bound):
+    """``cross="score"``: over every joint action of a 2-transition batch (9 x 9, weighted
+    by the current policies' probabilities), the mean actor gradient equals the exact
+    estimator's mean gradient: the leave-one-out baseline adds no bias. Both sides are
+    float32 sums of 81 weighted gradients of O(1) entries, so they agree to rounding (1e-5
+    absolute); at a single joint action the two estimates differ (checked below)."""
+    _, params = disc
+    b = 2
+    obs = jax.random.normal(jax.random.key(8), (b, N, 1))
+    state = obs.reshape(b, -1)
+    z = jax.nn.one_hot(jnp.array([2, 0]), LATENTS)
+    zs, lw = jnp.eye(LATENTS), jnp.full(LATENTS, -math.log(LATENTS))
+    mask = jnp.ones((b, N, A), bool).at[0, 1, 0].set(False)
+    kw = dict(alpha=0.3, beta=0.7, bound=bound, use_mi=True)
+    probs = np.stack([np.exp(np.asarray(jax.nn.log_softmax(
+        params.policy.dist(obs[i], z[i], mask[i])), np.float64)) for i in range(b)])
+    joints = np.array(list(itertools.product(range(A), repeat=N)))  # [9, N]
+    combos = np.array([[j0, j1] for j0 in joints for j1 in joints])  # [81, b, N]
+    weights = np.array([np.prod([probs[i, k, c[i, k]] for i in range(b) for k in range(N)])
+                        for c in combos])
+    assert np.isclose(weights.sum(), 1.0)
+
+    def flat_grad(index, cross, qnets):
+        g = jax.grad(L.actor_loss_discrete)(params.policy, params.critics, qnets, obs, state,
+                                            z, zs, lw, index, mask, cross=cross, **kw)
+        return jax.flatten_util.ravel_pytree(g)[0]
+
+    def expected(cross, qnets=params.qnets):  # the mean gradient over the 81 joint actions
+        grads = jax.jit(jax.vmap(lambda i: flat_grad(i, cross, qnets)))(jnp.asarray(combos))
+        return np.einsum("c,cp->p", weights, np.asarray(grads, np.float64))
+
+    exact, score = expected("exact"), expected("score")
+    np.testing.assert_allclose(score, exact, rtol=0, atol=1e-5)
+    # Not equal sample by sample: the two estimators differ at a single joint action.
+    one = jnp.asarray(combos[5])
+    assert np.max(np.abs(flat_grad(one, "score", params.qnets)
+                         - flat_grad(one, "exact", params.qnets))) > 1e-3
 
 
 def test_temperature_loss_gradient_sign():

@@ -8,15 +8,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from infomarl.policies.networks import LATENT_INPUTS
+from infomarl.policies.networks import ACTION_INPUTS, LATENT_INPUTS
 
 __all__ = ["VM3ACConfig", "masac_config", "preset", "PRESETS", "MI_BOUNDS", "LATENTS",
-           "LATENT_INPUTS", "BOOTSTRAP_MODES", "ALGORITHMS"]
+           "LATENT_INPUTS", "ACTION_INPUTS", "BOOTSTRAP_MODES", "ALGORITHMS", "MI_CROSS_GRADS",
+           "LEARNERS"]
 
 BOOTSTRAP_MODES = ("auto", "truncation", "termination")
 MI_BOUNDS = ("paper", "marginal")
 LATENTS = ("gaussian", "categorical")
-ALGORITHMS = ("vm3ac", "masac")
+ALGORITHMS = ("vm3ac", "masac", "maddpg")
+MI_CROSS_GRADS = ("exact", "score")
+LEARNERS = ("soft", "maddpg")
 
 
 def _int(name, v, low):
@@ -130,6 +133,47 @@ class VM3ACConfig:
             ``"truncation"`` (always bootstrap: pure time limits, as in JaxMARL's MPE), or
             ``"auto"``: bootstrap where the env says the end was a truncation (PettingZoo
             envs do), else termination.
+        action_input: where the joint action enters the critics and the variational ``q``
+            (:class:`~infomarl.policies.networks.Critic`): ``"first"`` (default; with the
+            state, in the first layer) or ``"late"`` (after one state-only layer, as in
+            DDPG's critic; needs two hidden layers). The discrete actor's exact expectation
+            evaluates the critics at every agent's every option: late, each such variant
+            costs the layers after the actions enter only.
+        mi_cross_grad: how the discrete actor's gradient treats the terms of the *other*
+            agents' ``log q^k(a^k | a^{-k}, s)`` that depend on agent ``j``'s action:
+            ``"exact"`` (default; the expectation over agent ``j``'s every option, which
+            evaluates every ``q^k`` at every ``(j, c)``: ``N^2 n`` variants per transition)
+            or ``"score"`` (a score-function estimate ``grad log pi^j(a^j) (f_j - b_j)``
+            at the sampled joint action, with ``f_j = sum_{k != j} log q^k`` and ``b_j``
+            the leave-one-out mean of ``f_j`` over the batch: unbiased, ``N`` q passes).
+            The own term ``log q^j(c | a^{-j})`` and every other term keep the exact
+            expectation either way.
+        share_actors: one actor network for all agents (parameter sharing), each agent's
+            observation followed by its one-hot index; else one network per agent.
+        obs_history: the actors see the last ``obs_history`` observations of their agent
+            (oldest first, zeros before the episode's first step), stacked; 1: the current
+            one only. Needs episodes longer than one step (not a one-step matrix game).
+        n_step: the critic learns from ``n_step``-step returns
+            ``sum_{i<n} gamma^i r_{t+i} + gamma^n V(s_{t+n})``, cut at the episode's end
+            (bootstrapped there only where the end is a truncation); the transitions enter
+            the replay ``n_step - 1`` steps late. 1: one-step targets.
+        target_entropy_ratio: ``None`` (``target_entropy`` applies) or, for discrete
+            actions, the per-agent entropy target ``ratio x log(legal actions)`` of each
+            replayed state (its action mask): a unit with two legal actions is not asked
+            for the entropy of ten. Overrides ``target_entropy``.
+        normalize_reward: divide the rewards the learner sees by the running standard
+            deviation of the discounted return (per env, over the steps collected so far;
+            the scale is applied when a batch is replayed, so every batch uses one scale;
+            metrics stay in the env's units). Multiplies with ``reward_scale``.
+        learner: ``"soft"`` (VM3-AC and MASAC: soft actor-critic) or ``"maddpg"``
+            (deterministic actors, :mod:`infomarl.policies.maddpg`; build it with
+            :func:`~infomarl.policies.maddpg.maddpg_config`).
+        gumbel_temperature: MADDPG, discrete actions: the temperature of the
+            straight-through Gumbel-softmax of the actor update.
+        exploration_noise: MADDPG, ``Box`` actions: the standard deviation of the Gaussian
+            exploration noise (in the ``[-1, 1]`` action units).
+        policy_reg: MADDPG: weight of the mean squared logits / pre-``tanh`` means in the
+            actor loss.
     """
 
     total_steps: int = 10_000
@@ -165,10 +209,22 @@ class VM3ACConfig:
     hidden: tuple[int, ...] = (64, 64)
     q_hidden: tuple[int, ...] | None = None
     bootstrap: str = "auto"
+    action_input: str = "first"
+    mi_cross_grad: str = "exact"
+    share_actors: bool = False
+    obs_history: int = 1
+    n_step: int = 1
+    target_entropy_ratio: float | None = None
+    normalize_reward: bool = False
+    learner: str = "soft"
+    gumbel_temperature: float = 1.0
+    exploration_noise: float = 0.1
+    policy_reg: float = 1e-3
 
     def __post_init__(self):
         for name in ("total_steps", "num_envs", "steps_per_chunk", "updates_per_step",
-                     "actor_every", "q_steps", "buffer_size", "batch_size", "mixture_size"):
+                     "actor_every", "q_steps", "buffer_size", "batch_size", "mixture_size",
+                     "obs_history", "n_step"):
             _int(name, getattr(self, name), 1)
         for name in ("learning_starts", "latent_dim", "mi_warmup_updates"):
             _int(name, getattr(self, name), 0)
@@ -191,6 +247,11 @@ class VM3ACConfig:
                 and math.isfinite(self.mi_warmup_alpha) and self.mi_warmup_alpha >= 0):
             raise ValueError(f"`mi_warmup_alpha` must be finite and >= 0, got "
                              f"{self.mi_warmup_alpha!r}")
+        if self.learning_updates == 0:
+            raise ValueError(f"`total_steps` ({self.total_steps}, {self.num_chunks} chunks of "
+                             f"{self.steps_per_chunk_total} transitions) is no longer than "
+                             f"`learning_starts` ({self.learning_starts}): the run would end "
+                             f"before its first gradient update")
         if self.mi_warmup_updates > 0:
             if self.z_size == 0:
                 raise ValueError(f"`mi_warmup_updates` ({self.mi_warmup_updates}) needs a "
@@ -225,6 +286,40 @@ class VM3ACConfig:
         if self.latent == "categorical" and self.num_latents < 2:
             raise ValueError(f"a categorical latent needs `num_latents` >= 2, got "
                              f"{self.num_latents!r}")
+        if self.action_input not in ACTION_INPUTS:
+            raise ValueError(f"unknown `action_input` {self.action_input!r}; choose from "
+                             f"{ACTION_INPUTS}")
+        if self.action_input == "late" and len(self.hidden) < 2:
+            raise ValueError(f"`action_input='late'` needs at least two hidden layers, got "
+                             f"`hidden` = {self.hidden}")
+        if (self.action_input == "late" and self.q_hidden is not None
+                and len(self.q_hidden) < 2):
+            raise ValueError(f"`action_input='late'` needs at least two hidden layers, got "
+                             f"`q_hidden` = {self.q_hidden}")
+        if self.learner not in LEARNERS:
+            raise ValueError(f"unknown `learner` {self.learner!r}; choose from {LEARNERS}")
+        _positive("gumbel_temperature", self.gumbel_temperature)
+        for name in ("exploration_noise", "policy_reg"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v)
+                                           and v >= 0):
+                raise ValueError(f"`{name}` must be finite and >= 0, got {v!r}")
+        if self.learner == "maddpg" and (self.use_mi or self.z_size or self.learn_alpha):
+            raise ValueError("MADDPG (`learner='maddpg'`) has no latent, no MI bound and no "
+                             "learned temperature: build it with maddpg_config")
+        if self.mi_cross_grad not in MI_CROSS_GRADS:
+            raise ValueError(f"unknown `mi_cross_grad` {self.mi_cross_grad!r}; choose from "
+                             f"{MI_CROSS_GRADS}")
+        for name in ("share_actors", "normalize_reward"):
+            if not isinstance(getattr(self, name), bool | np.bool_):
+                raise ValueError(f"`{name}` must be True or False, got "
+                                 f"{getattr(self, name)!r}")
+        if self.target_entropy_ratio is not None and (
+                isinstance(self.target_entropy_ratio, bool)
+                or not isinstance(self.target_entropy_ratio, int | float)
+                or not 0.0 <= self.target_entropy_ratio <= 1.0):
+            raise ValueError(f"`target_entropy_ratio` must be None or in [0, 1], got "
+                             f"{self.target_entropy_ratio!r}")
         if self.batch_size > self.buffer_size:
             raise ValueError(f"`batch_size` ({self.batch_size}) must not exceed `buffer_size` "
                              f"({self.buffer_size})")
@@ -270,7 +365,10 @@ class VM3ACConfig:
 
     @property
     def algorithm(self) -> str:
-        """``"masac"`` without MI and latent, else ``"vm3ac"``."""
+        """``"maddpg"`` (``learner="maddpg"``), ``"masac"`` without MI and latent, else
+        ``"vm3ac"``."""
+        if self.learner == "maddpg":
+            return "maddpg"
         return "masac" if not self.use_mi and self.z_size == 0 else "vm3ac"
 
     def to_dict(self) -> dict:
@@ -305,6 +403,8 @@ def masac_config(**kwargs) -> VM3ACConfig:
             raise ValueError(f"MASAC has `{name}` = 0, got {kwargs[name]!r}")
     if kwargs.get("latent", "gaussian") != "gaussian":
         raise ValueError(f"MASAC has no latent, got `latent` = {kwargs['latent']!r}")
+    if kwargs.get("learner", "soft") != "soft":
+        raise ValueError(f"MASAC is a soft learner, got `learner` = {kwargs['learner']!r}")
     return VM3ACConfig(**{**kwargs, "beta_mi": 0.0, "beta_mi_end": None, "latent_dim": 0,
                           "latent": "gaussian"})
 
@@ -324,11 +424,19 @@ PRESETS: dict[str, dict] = {
                 buffer_size=1_000_000, batch_size=256, learning_starts=10_000, gamma=0.95,
                 tau=0.005, actor_lr=3e-4, critic_lr=1e-3, q_lr=1e-3, alpha=0.05,
                 learn_alpha=True, hidden=(64, 64), bootstrap="truncation"),
-    # SMAX: discrete, action masks, episodes end by a win, a loss or the step limit.
-    "smax": dict(total_steps=200_000, num_envs=16, steps_per_chunk=100, updates_per_step=2,
+    # SMAX: discrete, action masks, episodes end by a win, a loss or the step limit (100
+    # steps, no truncation flag: every end is a termination). One actor shared by the agents
+    # (their index appended), the actions entering the critics after one state layer,
+    # 3-step returns from replayed sequences, rewards over the running return's scale,
+    # entropy targets from each state's legal actions; 64 envs and one update per
+    # iteration (MASAC >= 5 000 env steps/s on 3m on a shared 2-core CPU). Tuned on 3m
+    # (docs/benchmarks.md); 2 x 10^5 env steps.
+    "smax": dict(total_steps=200_000, num_envs=64, steps_per_chunk=25, updates_per_step=1,
                  buffer_size=200_000, batch_size=256, learning_starts=5_000, gamma=0.99,
                  tau=0.005, actor_lr=3e-4, critic_lr=1e-3, q_lr=1e-3, alpha=0.05,
-                 learn_alpha=True, hidden=(64, 64), bootstrap="auto"),
+                 learn_alpha=True, hidden=(64, 64), bootstrap="auto", share_actors=True,
+                 action_input="late", n_step=3, normalize_reward=True,
+                 target_entropy_ratio=0.3),
 }
 VM3AC_EXTRAS: dict[str, dict] = {
     # A reward-free MI warm-up (1000 of the 3000 updates, temperature 0.01): the latent
@@ -343,7 +451,11 @@ VM3AC_EXTRAS: dict[str, dict] = {
     # benchmark run used it).
     "mpe": dict(beta_mi=0.05, latent="gaussian", latent_dim=4, mixture_size=8,
                 latent_input="bilinear"),
-    "smax": dict(beta_mi=0.05, latent="categorical", num_latents=8),
+    # Four latent values, the bilinear actor (the mixture's logits from one trunk pass), a
+    # narrow q, and the score-function estimate of the other agents' q terms: the update
+    # within 1.5x MASAC's time on 2s3z (docs/benchmarks.md).
+    "smax": dict(beta_mi=0.05, latent="categorical", num_latents=4, latent_input="bilinear",
+                 q_hidden=(32, 32), mi_cross_grad="score"),
 }
 
 
@@ -353,7 +465,7 @@ def preset(family: str, algorithm: str = "vm3ac", **overrides) -> VM3ACConfig:
     Args:
         family: ``"matrix"`` (one-step games), ``"mpe"`` (JaxMARL / mpe2 particle envs) or
             ``"smax"`` (JaxMARL's StarCraft micromanagement).
-        algorithm: ``"vm3ac"`` or ``"masac"``.
+        algorithm: ``"vm3ac"``, ``"masac"`` or ``"maddpg"``.
         overrides: fields to change (e.g. ``total_steps``).
 
     Raises:
@@ -365,4 +477,8 @@ def preset(family: str, algorithm: str = "vm3ac", **overrides) -> VM3ACConfig:
         raise ValueError(f"unknown `algorithm` {algorithm!r}; choose from {ALGORITHMS}")
     if algorithm == "masac":
         return masac_config(**{**PRESETS[family], **overrides})
+    if algorithm == "maddpg":
+        from infomarl.policies.maddpg import preset as maddpg_preset
+
+        return maddpg_preset(family, **overrides)
     return VM3ACConfig(**{**PRESETS[family], **VM3AC_EXTRAS[family], **overrides})

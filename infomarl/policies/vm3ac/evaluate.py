@@ -14,6 +14,7 @@ from infomarl.policies.vm3ac.policy import (
     draw_latent,
     sample_actions,
     shared_latent,
+    stack_frames,
 )
 from infomarl.types import Array, PRNGKey
 
@@ -47,10 +48,10 @@ def _check(policy, num_episodes, mode):
         _resolve_latent(policy, "best")  # a clear error without a chosen z*
 
 
-_ROUNDS: dict = {}  # (id(env), envs per round, mode, max_steps) -> (env, (E, jitted round))
+_ROUNDS: dict = {}  # (id(env), envs per round, mode, max_steps, history) -> (env, round)
 
 
-def _make_round(env, per_round: int, mode: str, max_steps: int):
+def _make_round(env, per_round: int, mode: str, max_steps: int, history: int = 1):
     """``(E, round(key, policy) -> (returns [E], won [E], length [E]))``, jitted once per env,
     mode and cap (the policy is an argument: every seed reuses the compilation)."""
     probe = vectorize(env, 1)
@@ -74,12 +75,20 @@ def _make_round(env, per_round: int, mode: str, max_steps: int):
             return jnp.argmax(out, axis=-1).astype(jnp.int32)
         return policy.to_env(jnp.tanh(out[0]), None)
 
+    def frames_of(obs, frames, first):
+        """The actors' input after observing ``obs [E, N, O]``: the frame history."""
+        if history == 1:
+            return obs
+        return stack_frames(frames, obs, first)
+
     @jax.jit
     def one_round(key, policy):
         key_reset, key_shared, key_loop = jax.random.split(key, 3)
         e = vec.num_envs
         seeds = jax.random.split(key_shared, e)
         env_state, obs, _, mask = vec.reset(key_reset)
+        if history > 1:
+            obs = frames_of(obs, jnp.zeros(obs.shape[:2] + (history, obs.shape[-1])), True)
         zeros = jnp.zeros(e, jnp.float32)
         init = (jnp.zeros((), jnp.int32), env_state, obs, mask, zeros, jnp.zeros(e, bool),
                 jnp.zeros(e, bool), jnp.zeros(e, jnp.int32), key_loop)
@@ -90,15 +99,16 @@ def _make_round(env, per_round: int, mode: str, max_steps: int):
         def body(c):
             t, env_state, obs, mask, total, finished, won, length, k = c
             k, key_t, key_step = jax.random.split(k, 3)
+            inputs = obs if history == 1 else obs.reshape(obs.shape[:2] + (-1,))
             acts = jax.vmap(lambda kt, sd, o, m: choose(policy, kt, sd, t, o, m))(
-                jax.random.split(key_t, e), seeds, obs, mask)
+                jax.random.split(key_t, e), seeds, inputs, mask)
             st = vec.step(key_step, env_state, acts)
             live = ~finished
             total = total + jnp.where(live, st.reward, 0.0)
             won = won | (live & st.won)
             length = length + live.astype(jnp.int32)
-            return (t + 1, st.env_state, st.obs, st.mask, total, finished | st.done, won,
-                    length, k)
+            return (t + 1, st.env_state, frames_of(st.obs, obs, st.done), st.mask, total,
+                    finished | st.done, won, length, k)
 
         out = jax.lax.while_loop(cond, body, init)
         return out[4], out[6], out[7]
@@ -127,9 +137,9 @@ def evaluate_episodes(key: PRNGKey, policy: Policy, env, num_episodes: int, *,
     """
     _check(policy, num_episodes, mode)
     per_round = vectorize(env, 1).max_envs or num_episodes
-    sig = (id(env), per_round, mode, int(max_steps))
+    sig = (id(env), per_round, mode, int(max_steps), policy.history)
     if sig not in _ROUNDS:
-        _ROUNDS[sig] = (env, _make_round(env, per_round, mode, int(max_steps)))
+        _ROUNDS[sig] = (env, _make_round(env, per_round, mode, int(max_steps), policy.history))
     vec_envs, one_round = _ROUNDS[sig][1]
     rounds = -(-num_episodes // vec_envs)
     parts = [one_round(k, policy) for k in jax.random.split(key, rounds)]

@@ -32,7 +32,7 @@ from infomarl.policies.vm3ac.policy import Policy, Sample, gaussian_logpdf, samp
 from infomarl.types import Array
 
 __all__ = ["rest_inputs", "log_q", "policy_entropies", "mi_bound_terms", "soft_target",
-           "critic_loss", "actor_loss_discrete", "actor_loss_continuous",
+           "critic_loss", "actor_loss_discrete", "cross_log_q_advantages", "actor_loss_continuous",
            "actor_objective_continuous", "variational_loss",
            "temperature_loss", "q_values", "mixture_probs", "discrete_action_mi",
            "discrete_latent_mi", "entropy"]
@@ -152,9 +152,12 @@ def q_values(critics: Critic, state: Array, enc: Array) -> Array:
 
 
 def soft_target(q_next: Array, logp_next: Array, bound_next: Array, reward: Array,
-                terminated: Array, *, gamma: float, alpha, beta: float) -> Array:
+                terminated: Array, *, gamma: float, alpha, beta: float,
+                discount: Array | None = None) -> Array:
     """The critic target ``y = r + gamma (1 - d) [min_k Q'_k - alpha sum_j log pi^j +
-    beta B]`` with ``B`` the MI bound of the next transition summed over agents.
+    beta B]`` with ``B`` the MI bound of the next transition summed over agents (``discount``
+    given: ``y = r + discount [...]``, the n-step form where ``r`` is the discounted sum of
+    the rewards and ``discount = gamma^k (1 - d)`` at the bootstrap state ``k`` steps on).
 
     Args:
         q_next: ``[B, 2]`` target critics at ``(s', a')``.
@@ -163,11 +166,14 @@ def soft_target(q_next: Array, logp_next: Array, bound_next: Array, reward: Arra
         reward: ``[B]`` team rewards.
         terminated: ``[B]`` 1.0 where the episode terminated (no bootstrap).
         gamma, alpha, beta: discount, temperature, MI weight.
+        discount: ``[B]`` or ``None`` (then ``gamma (1 - terminated)``).
 
     Returns:
         ``[B]`` targets.
     """
     soft_v = jnp.min(q_next, axis=-1) - alpha * jnp.sum(logp_next, axis=-1) + beta * bound_next
+    if discount is not None:
+        return reward + discount * soft_v
     return reward + gamma * (1.0 - terminated) * soft_v
 
 
@@ -202,10 +208,42 @@ def _log_q_at_own_options(qnets: VariationalQ, state: Array, onehot: Array,
     return jnp.sum(jax.vmap(per_agent)(qnets, rest, index, jnp.arange(n)), axis=0)
 
 
+def _own_log_q(qnets: VariationalQ, state: Array, onehot: Array) -> Array:
+    """``log q^j(c | a^{-j}, s)`` at every agent's every option: ``[N (j), n (c)]`` (agent
+    ``j``'s own slot is zeroed in its input, so one pass of each ``q^j`` gives every ``c``)."""
+    return jax.nn.log_softmax(_q_out(qnets, state, onehot))
+
+
+def cross_log_q_advantages(qnets: VariationalQ, state: Array, index: Array,
+                           num_options: int, *, own_log_q: Array | None = None) -> Array:
+    """The score-function weights of ``mi_cross_grad="score"``: ``[B, N]``.
+
+    ``f_j = sum_{k != j} log q^k(a^k | a^{-k}, s)`` at each transition's sampled joint action
+    (the terms of the other agents' ``q`` that depend on agent ``j``'s action), less the
+    leave-one-out mean of ``f_j`` over the batch's other transitions (a baseline that does
+    not depend on the transition's own actions, so the estimate stays unbiased; 0 for a
+    batch of one).
+
+    Args:
+        state: ``[B, state_dim]``; index: ``[B, N]`` sampled options; num_options: ``n``;
+        own_log_q: ``log q^j(c | a^{-j}, s)`` ``[B, N, n]`` at these joint actions if
+            already computed, else ``None``.
+    """
+    if own_log_q is None:
+        onehot = jax.nn.one_hot(index, num_options, dtype=jnp.float32)
+        own_log_q = jax.vmap(lambda s, e: _own_log_q(qnets, s, e))(state, onehot)
+    lq = jnp.take_along_axis(own_log_q, index[..., None], axis=-1)[..., 0]  # [B, N]
+    f = jnp.sum(lq, axis=-1, keepdims=True) - lq
+    b = f.shape[0]
+    baseline = (jnp.sum(f, axis=0, keepdims=True) - f) / max(b - 1, 1) if b > 1 else 0.0
+    return jax.lax.stop_gradient(f - baseline)
+
+
 def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, obs: Array,
                         state: Array, z: Array, zs: Array, log_w: Array, index: Array,
                         mask: Array | None, *, alpha, beta: float, bound: str,
-                        use_mi: bool, reward_weight=1.0, own: bool = False) -> Array:
+                        use_mi: bool, reward_weight=1.0, own: bool = False,
+                        cross: str = "exact") -> Array:
     """Discrete actor loss with the exact expectation over each agent's own action.
 
     For agent ``j`` with the others' sampled options ``a^{-j}`` held fixed, and ``c`` its own
@@ -218,7 +256,12 @@ def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, ob
 
     (the last term for the ``"marginal"`` bound, differentiated through every mixture
     latent; the ``beta`` terms only where ``use_mi``). ``reward_weight`` multiplies the
-    critic's ``min_k Q_k``: 0 during the reward-free MI warm-up, else 1.
+    critic's ``min_k Q_k``: 0 during the reward-free MI warm-up, else 1. With ``cross =
+    "score"`` the other agents' terms ``sum_{k != j} log q^k`` leave ``J_j(c)`` and enter as
+    the score-function term ``- beta sum_j A_j log pi^j(a^j)`` at the sampled options, with
+    ``A_j`` from :func:`cross_log_q_advantages`: the same gradient in expectation over the
+    sampled actions, without evaluating every ``q^k`` at every ``(j, c)`` (the loss's value
+    differs).
 
     Args:
         obs: ``[B, N, obs_dim]``; state: ``[B, state_dim]``; z: ``[B, z_size]``;
@@ -227,9 +270,17 @@ def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, ob
         index: ``[B, N]`` sampled options of the current policies (constants);
         mask: ``[B, N, n]`` available actions or ``None``;
         own: each transition's ``z`` is the mixture's first component and ``zs`` holds the
-            others (see :func:`policy_entropies`).
+            others (see :func:`policy_entropies`);
+        cross: ``"exact"`` or ``"score"`` (see above).
+
+    Raises:
+        ValueError: an unknown ``cross``.
     """
-    def one(o, s, zz, zm, lw, idx, m):
+    if cross not in ("exact", "score"):
+        raise ValueError(f"unknown `cross` {cross!r}; choose from ('exact', 'score')")
+    score = use_mi and cross == "score"
+
+    def one(o, s, zz, zm, lw, idx, m, adv, own_lq):
         feats = policy.features(o)  # once, for the sample's latent and every mixture latent
         logits = policy.dist_from_features(feats, zz, m)
         k = logits.shape[-1]
@@ -240,19 +291,29 @@ def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, ob
         value = reward_weight * q - alpha * logp
         extra = 0.0
         if use_mi:
-            value = value + beta * _log_q_at_own_options(qnets, s, base, idx)
+            if score:
+                value = value + beta * own_lq
+                extra = -beta * jnp.sum(adv * jnp.sum(base * logp, axis=-1))
+            else:
+                value = value + beta * _log_q_at_own_options(qnets, s, base, idx)
             if bound == "paper":
                 value = value - beta * logp
             else:
                 p = _marginal_probs(policy, feats, jnp.exp(logp) if own else None, zm, lw, m)
-                extra = -beta * jnp.sum(-_xlogx(p))
+                extra = extra - beta * jnp.sum(-_xlogx(p))
         return -jnp.sum(jnp.exp(logp) * value) + extra
 
     if mask is None:
         mask = jnp.ones(index.shape + (policy.actors.action_dim,), bool)
+    if score:  # q^j at the sampled joint actions, once: the own term and the weights
+        onehot = jax.nn.one_hot(index, mask.shape[-1], dtype=jnp.float32)
+        own_lq = jax.vmap(lambda s, e: _own_log_q(qnets, s, e))(state, onehot)  # [B, N, n]
+        adv = cross_log_q_advantages(qnets, state, index, mask.shape[-1], own_log_q=own_lq)
+    else:
+        own_lq = adv = jnp.zeros(index.shape, jnp.float32)
     zs_axis, lw_axis = _in_axes(zs, log_w)
-    return jnp.mean(jax.vmap(one, in_axes=(0, 0, 0, zs_axis, lw_axis, 0, 0))(
-        obs, state, z, zs, log_w, index, mask))
+    return jnp.mean(jax.vmap(one, in_axes=(0, 0, 0, zs_axis, lw_axis, 0, 0, 0, 0))(
+        obs, state, z, zs, log_w, index, mask, adv, own_lq))
 
 
 def actor_loss_continuous(policy: Policy, critics: Critic, qnets: VariationalQ, obs: Array,
@@ -312,10 +373,16 @@ def variational_loss(qnets: VariationalQ, state: Array, sample: Sample, discrete
     return -jnp.mean(lq)
 
 
-def temperature_loss(log_alpha: Array, entropy_: Array, target_entropy: float) -> Array:
+def temperature_loss(log_alpha: Array, entropy_: Array, target_entropy) -> Array:
     """SAC temperature loss ``log_alpha * (H - H_target)``: descending it raises ``alpha``
-    when the mean per-agent entropy ``H`` (a constant) is below the target."""
-    return log_alpha * (jax.lax.stop_gradient(jnp.mean(entropy_)) - target_entropy)
+    when the mean per-agent entropy ``H`` (a constant) is below the target.
+
+    ``target_entropy`` is a float, or an array broadcastable to ``entropy_`` (a target per
+    state and agent, e.g. from its legal actions): then ``H - H_target`` is their mean
+    difference."""
+    if isinstance(target_entropy, int | float):
+        return log_alpha * (jax.lax.stop_gradient(jnp.mean(entropy_)) - target_entropy)
+    return log_alpha * jax.lax.stop_gradient(jnp.mean(entropy_ - target_entropy))
 
 
 def discrete_action_mi(probs: Array, log_w: Array) -> Array:

@@ -14,7 +14,8 @@ from infomarl.policies.networks import Actor
 from infomarl.types import Array, PRNGKey
 
 __all__ = ["Policy", "Sample", "init_policy", "sample_actions", "sample_from_noise", "act",
-           "shared_latent", "draw_latent", "mixture_latents", "EXECUTION_LATENTS", "MASK_LOGIT"]
+           "shared_latent", "draw_latent", "mixture_latents", "stack_frames",
+           "EXECUTION_LATENTS", "MASK_LOGIT"]
 
 MASK_LOGIT = -1e9  # logit of an unavailable action: probability 0, log-probability finite
 EXECUTION_LATENTS = ("zero", "best")
@@ -36,6 +37,10 @@ class Policy(eqx.Module):
         z_size: length of the latent input (``latent_dim``, or ``num_latents`` one-hot; 0:
             no latent).
         low, high: env bounds of ``Box`` actions.
+        shared: one actor for every agent (no leading axis on ``actors``), each agent's
+            observation followed by its one-hot index (parameter sharing).
+        history: observations per actor input (the last ``history`` of the agent's, oldest
+            first: see :func:`stack_frames`).
     """
 
     actors: Actor
@@ -47,6 +52,8 @@ class Policy(eqx.Module):
     z_size: int = eqx.field(static=True)
     low: float = eqx.field(static=True)
     high: float = eqx.field(static=True)
+    shared: bool = eqx.field(static=True, default=False)
+    history: int = eqx.field(static=True, default=1)
 
     @property
     def num_agents(self) -> int:
@@ -55,8 +62,20 @@ class Policy(eqx.Module):
 
     @property
     def obs_dim(self) -> int:
-        """Observation length each actor reads."""
-        return self.actors.in_size - self.z_size
+        """Observation length each actor reads (``history`` frames of :attr:`frame_dim`)."""
+        return self.actors.in_size - self.z_size - (self.num_agents if self.shared else 0)
+
+    @property
+    def frame_dim(self) -> int:
+        """Length of one of the agent's observations (``obs_dim / history``)."""
+        return self.obs_dim // self.history
+
+    def _per_agent(self, fn, *args):
+        """``fn(actor, *per-agent args)`` for every agent: the stacked actors vmapped, or the
+        shared one broadcast."""
+        if self.shared:
+            return jax.vmap(lambda *a: fn(self.actors, *a))(*args)
+        return eqx.filter_vmap(fn)(self.actors, *args)
 
     @property
     def latent_dim(self) -> int:
@@ -67,11 +86,13 @@ class Policy(eqx.Module):
         """The latent-free part of every actor (:meth:`Actor.features
         <infomarl.policies.networks.Actor.features>`): ``[N, obs_dim]`` -> ``[N, F]``. Compute
         it once and pass it to :meth:`dist_from_features` for each latent."""
-        return eqx.filter_vmap(lambda actor, o: actor.features(o))(self.actors, obs)
+        if self.shared:  # the agent's one-hot index follows its observation
+            obs = jnp.concatenate([obs, jnp.eye(self.num_agents, dtype=obs.dtype)], axis=-1)
+        return self._per_agent(lambda actor, o: actor.features(o), obs)
 
     def dist_from_features(self, feats: Array, z: Array, mask: Array | None = None):
         """:meth:`dist` from ``features(obs) [N, F]``: the same outputs."""
-        out = eqx.filter_vmap(lambda actor, h: actor.head(h, z))(self.actors, feats)
+        out = self._per_agent(lambda actor, h: actor.head(h, z), feats)
         if self.discrete and mask is not None:
             out = jnp.where(mask, out, MASK_LOGIT)
         return out
@@ -79,8 +100,8 @@ class Policy(eqx.Module):
     def dists_from_features(self, feats: Array, zs: Array, mask: Array | None = None):
         """:meth:`dist_from_features` at every latent of ``zs [M, z_size]``: logits
         ``[M, N, n]`` or ``(mean, log_std)`` each ``[M, N, d]``."""
-        out = eqx.filter_vmap(lambda actor, h: actor.heads(h, zs), out_axes=1)(self.actors,
-                                                                                feats)
+        out = self._per_agent(lambda actor, h: actor.heads(h, zs), feats)
+        out = jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), out)  # [N, M, ...] -> [M, N, ...]
         if self.discrete and mask is not None:
             out = jnp.where(mask[None], out, MASK_LOGIT)
         return out
@@ -106,16 +127,42 @@ class Policy(eqx.Module):
 
 
 def init_policy(key: PRNGKey, spec: EnvSpec, z_size: int, latent: str,
-                hidden: tuple[int, ...], latent_input: str = "concat") -> Policy:
-    """Fresh actors for ``spec`` (one per agent, stacked); ``latent_input``: how ``z``
+                hidden: tuple[int, ...], latent_input: str = "concat", *, shared: bool = False,
+                history: int = 1) -> Policy:
+    """Fresh actors for ``spec``: one per agent, stacked (or one shared by every agent,
+    ``shared``), reading ``history`` stacked observations; ``latent_input``: how ``z``
     enters each actor (``"concat"`` or ``"bilinear"``, see
     :class:`~infomarl.policies.networks.Actor`)."""
-    actors = eqx.filter_vmap(lambda k: Actor(spec.obs_dim, z_size, spec.action_dim,
-                                             spec.discrete, hidden, latent_input=latent_input,
-                                             key=k))(
-        jax.random.split(key, spec.num_agents))
+    obs_in = spec.obs_dim * int(history) + (spec.num_agents if shared else 0)
+
+    def make(k):
+        return Actor(obs_in, z_size, spec.action_dim, spec.discrete, hidden,
+                     latent_input=latent_input, key=k)
+
+    actors = make(key) if shared else eqx.filter_vmap(make)(jax.random.split(key,
+                                                                            spec.num_agents))
     return Policy(actors, jnp.zeros(z_size, jnp.float32), jnp.zeros((), jnp.float32), spec.agents,
-                  spec.discrete, latent, int(z_size), spec.low, spec.high)
+                  spec.discrete, latent, int(z_size), spec.low, spec.high, bool(shared),
+                  int(history))
+
+
+def stack_frames(history: Array, obs: Array, first: Array | bool = False) -> Array:
+    """The frame history after observing ``obs``: ``[..., H, O]``, oldest first.
+
+    Args:
+        history: ``[..., H, O]`` the last ``H`` observations.
+        obs: ``[..., O]`` the new one.
+        first: where ``True`` a new episode starts and the older frames are zeroed: a bool
+            of the leading axes or of a prefix of them (e.g. ``[E]`` for ``[E, N, H, O]``).
+
+    Returns:
+        ``[..., H, O]``: ``history`` shifted by one with ``obs`` last.
+    """
+    shifted = jnp.concatenate([history[..., 1:, :], obs[..., None, :]], axis=-2)
+    first = jnp.asarray(first, bool)
+    first = first.reshape(first.shape + (1,) * (history.ndim - first.ndim))  # leading axes
+    fresh = jnp.concatenate([jnp.zeros_like(history[..., 1:, :]), obs[..., None, :]], axis=-2)
+    return jnp.where(first, fresh, shifted)
 
 
 def draw_latent(key: PRNGKey, latent: str, z_size: int) -> Array:
@@ -292,6 +339,10 @@ def act(params, obs, z=None, key: PRNGKey | None = None, *, mask=None) -> Array:
     if not isinstance(policy, Policy):
         raise TypeError(f"`params` must be Params or Policy, got {type(params).__name__}")
     n, obs_dim = policy.num_agents, policy.obs_dim
+    if isinstance(obs, dict) and policy.history > 1:
+        raise ValueError(f"this policy reads each agent's last {policy.history} observations: "
+                         f"pass them stacked as an array [{n}, {obs_dim}] (oldest first; see "
+                         f"stack_frames), not a dict of single observations")
     if isinstance(obs, dict):
         missing = [a for a in policy.agents if a not in obs]
         if missing:

@@ -32,11 +32,13 @@ from infomarl.policies.vm3ac.policy import (
     mixture_latents,
     sample_actions,
     sample_from_noise,
+    stack_frames,
 )
 from infomarl.types import Array, PRNGKey
 
-__all__ = ["Params", "OptStates", "TrainState", "Trainer", "init_params", "make_trainer",
-           "make_train", "choose_latent", "LOSS_NAMES", "MI_NAMES", "RL_EXTRA_HINT"]
+__all__ = ["Params", "OptStates", "TrainState", "RewardStats", "Trainer", "init_params",
+           "make_trainer", "make_train", "choose_latent", "sequence_batch", "LOSS_NAMES",
+           "MI_NAMES", "RL_EXTRA_HINT"]
 
 RL_EXTRA_HINT = 'pip install "infomarl[rl]"'
 LOSS_NAMES = ("critic_loss", "actor_loss", "q_loss", "alpha", "entropy")
@@ -64,6 +66,8 @@ class Params(eqx.Module):
         target_critics: their Polyak averages.
         qnets: one-vs-rest variational ``q^j``, stacked over agents.
         log_alpha: log temperature (scalar).
+        target_policy: the Polyak average of ``policy`` (MADDPG's target actors), or
+            ``None`` (the soft learners have none).
     """
 
     policy: Policy
@@ -71,6 +75,7 @@ class Params(eqx.Module):
     target_critics: Critic
     qnets: VariationalQ
     log_alpha: Array
+    target_policy: Policy | None = None
 
 
 def init_params(key: PRNGKey, config: VM3ACConfig, spec: EnvSpec) -> Params:
@@ -78,14 +83,18 @@ def init_params(key: PRNGKey, config: VM3ACConfig, spec: EnvSpec) -> Params:
     key_actor, key_critic, key_q = jax.random.split(key, 3)
     n, a = spec.num_agents, spec.action_dim
     policy = init_policy(key_actor, spec, config.z_size, config.latent, config.hidden,
-                         config.latent_input)
-    critics = eqx.filter_vmap(lambda k: Critic(spec.state_dim, n * a, config.hidden, key=k))(
+                         config.latent_input, shared=config.share_actors,
+                         history=config.obs_history)
+    critics = eqx.filter_vmap(lambda k: Critic(spec.state_dim, n * a, config.hidden,
+                                               action_input=config.action_input, key=k))(
         jax.random.split(key_critic, 2))
     qnets = eqx.filter_vmap(lambda k: VariationalQ(spec.state_dim, n, a, spec.discrete,
-                                                   config.q_widths, key=k))(
+                                                   config.q_widths,
+                                                   action_input=config.action_input, key=k))(
         jax.random.split(key_q, n))
     return Params(policy, critics, critics, qnets,
-                  jnp.asarray(math.log(config.alpha), jnp.float32))
+                  jnp.asarray(math.log(config.alpha), jnp.float32),
+                  policy if config.learner == "maddpg" else None)
 
 
 class OptStates(NamedTuple):
@@ -131,6 +140,9 @@ class TrainState(NamedTuple):
         episode_return: ``[E]`` running per-agent return of the current episodes.
         key: the run's PRNG key.
         iteration: iterations done (int32).
+        frames: ``[E, N, H, O]`` each agent's last ``H = obs_history`` observations (what
+            its actor reads), or ``None`` (``obs_history = 1``).
+        reward_stats: :class:`RewardStats` (``normalize_reward``), or ``None``.
     """
 
     params: Params
@@ -143,6 +155,45 @@ class TrainState(NamedTuple):
     episode_return: Array
     key: Array
     iteration: Array
+    frames: Any = None
+    reward_stats: Any = None
+
+
+class RewardStats(NamedTuple):
+    """Running statistics of the discounted return, for ``normalize_reward``.
+
+    Attributes:
+        ret: ``[E]`` each env's discounted return so far in its episode (learner's units).
+        count, mean, m2: Welford's count, mean and sum of squared deviations of ``ret`` over
+            every step collected.
+    """
+
+    ret: Array
+    count: Array
+    mean: Array
+    m2: Array
+
+    @classmethod
+    def init(cls, num_envs: int) -> RewardStats:
+        z = jnp.zeros((), jnp.float32)
+        return cls(jnp.zeros(num_envs, jnp.float32), z, z, z)
+
+    def update(self, reward: Array, done: Array, gamma: float) -> RewardStats:
+        """After one step of every env: ``reward [E]``, ``done [E]``."""
+        ret = self.ret * gamma + reward
+        n = jnp.asarray(ret.shape[0], jnp.float32)
+        b_mean = jnp.mean(ret)
+        b_m2 = jnp.sum((ret - b_mean) ** 2)
+        count = self.count + n
+        delta = b_mean - self.mean
+        mean = self.mean + delta * n / count
+        m2 = self.m2 + b_m2 + delta ** 2 * self.count * n / count
+        return RewardStats(jnp.where(done, 0.0, ret), count, mean, m2)
+
+    def scale(self) -> Array:
+        """The return's standard deviation (1 until two steps were seen; floored at 1e-4)."""
+        var = self.m2 / jnp.maximum(self.count - 1.0, 1.0)
+        return jnp.where(self.count > 1, jnp.sqrt(jnp.maximum(var, 1e-8)), 1.0)
 
 
 class Trainer(NamedTuple):
@@ -178,6 +229,74 @@ class Trainer(NamedTuple):
 
 def _default_target_entropy(spec: EnvSpec) -> float:
     return 0.2 * math.log(spec.action_dim) if spec.discrete else -float(spec.action_dim)
+
+
+def sequence_batch(seq: dict, *, history: int, n_step: int, gamma: float,
+                   world_state: bool) -> dict:
+    """The replayed transitions of sampled sequences: frame histories and n-step targets.
+
+    Each sequence holds ``L = history - 1 + n_step`` consecutive steps of one env; the
+    transition is the one at index ``t0 = history - 1``. Its actor input is the last
+    ``history`` observations up to ``t0`` that belong to its episode (zeros before the
+    episode's start, oldest first); its reward the ``n_step``-step discounted sum, cut at the
+    episode's end; its bootstrap point the step ``e`` where the episode ended in the window
+    (else ``n_step - 1``), with ``discount = gamma^(e + 1) (1 - terminated_e)`` and the next
+    input the history at ``t0 + e`` shifted by that step's true next observation.
+
+    Args:
+        seq: arrays ``[B, L, ...]``: ``obs [B, L, N, O]``, ``action``, ``reward``,
+            ``terminated``, ``done`` (1.0 where the episode ended after the step),
+            ``next_obs``, ``mask`` / ``next_mask`` and ``state`` / ``next_state`` where
+            present.
+        history, n_step, gamma: as in :class:`~infomarl.policies.vm3ac.config.VM3ACConfig`.
+        world_state: ``seq`` has ``state`` / ``next_state`` (else the critic's state is the
+            concatenation of the agents' current observations).
+
+    Returns:
+        a batch for the updates: ``obs`` / ``next_obs`` ``[B, N, history * O]``, ``state``,
+        ``next_state``, ``action``, ``reward``, ``discount``, ``terminated`` and the masks.
+    """
+    done = seq["done"] > 0.5  # [B, L]
+    b, length = done.shape
+    t0 = history - 1
+    rows = jnp.arange(b)
+    # cum[:, k]: episode ends among the steps before k.
+    cum = jnp.concatenate([jnp.zeros((b, 1), jnp.int32),
+                           jnp.cumsum(done.astype(jnp.int32), axis=1)], axis=1)
+
+    def frames_at(t):  # t [B]: the history up to step t, [B, N, H * O]
+        idx = t[:, None] + jnp.arange(1 - history, 1)[None]  # [B, H]
+        safe = jnp.clip(idx, 0, length - 1)
+        same = (idx >= 0) & (cum[rows, t][:, None] - cum[rows[:, None], safe] == 0)
+        frames = jnp.where(same[..., None, None], seq["obs"][rows[:, None], safe], 0.0)
+        n, o = frames.shape[2], frames.shape[3]
+        return jnp.transpose(frames, (0, 2, 1, 3)).reshape(b, n, history * o)
+
+    window = done[:, t0:t0 + n_step]  # [B, n]
+    ended = jnp.any(window, axis=1)
+    e = jnp.where(ended, jnp.argmax(window, axis=1), n_step - 1)  # bootstrap step
+    alive = jnp.arange(n_step)[None] <= e[:, None]
+    powers = gamma ** jnp.arange(n_step, dtype=jnp.float32)
+    reward = jnp.sum(jnp.where(alive, seq["reward"][:, t0:t0 + n_step], 0.0) * powers, axis=1)
+    at = t0 + e
+    terminated = seq["terminated"][rows, at]
+    discount = gamma ** (e + 1.0) * (1.0 - terminated)
+    t0s = jnp.full((b,), t0, jnp.int32)
+    cur = frames_at(t0s)
+    nxt_single = seq["next_obs"][rows, at]  # [B, N, O]
+    last = frames_at(at)
+    o = nxt_single.shape[-1]
+    nxt = jnp.concatenate([last[..., o:], nxt_single], axis=-1)
+    out = {"obs": cur, "action": seq["action"][:, t0], "reward": reward, "discount": discount,
+           "terminated": terminated, "next_obs": nxt}
+    if world_state:
+        out["state"], out["next_state"] = seq["state"][:, t0], seq["next_state"][rows, at]
+    else:
+        out["state"] = seq["obs"][:, t0].reshape(b, -1)
+        out["next_state"] = nxt_single.reshape(b, -1)
+    if "mask" in seq:
+        out["mask"], out["next_mask"] = seq["mask"][:, t0], seq["next_mask"][rows, at]
+    return out
 
 
 def _encode(spec: EnvSpec, action: Array) -> Array:
@@ -279,7 +398,8 @@ class _Updater:
         else:
             bound_next = jnp.zeros(next_obs.shape[0])
         y = L.soft_target(q_next, nxt.logp, bound_next, batch["reward"], batch["terminated"],
-                          gamma=c.gamma, alpha=alpha, beta=beta)
+                          gamma=c.gamma, alpha=alpha, beta=beta,
+                          discount=batch.get("discount"))
         loss, grads = jax.value_and_grad(L.critic_loss)(
             params.critics, batch["state"], _encode(self.spec, batch["action"]),
             jax.lax.stop_gradient(y))
@@ -306,7 +426,7 @@ class _Updater:
             cur = self.sample_batch(key_a, params.policy, obs, z, mask)
             loss, grads = jax.value_and_grad(L.actor_loss_discrete)(
                 params.policy, params.critics, params.qnets, obs, states, z, zs, lw,
-                cur.index, mask, **kw)
+                cur.index, mask, cross=c.mi_cross_grad, **kw)
             ent = jax.vmap(lambda o, zz, m: L.entropy(params.policy.dist(o, zz, m)))(
                 obs, z, mask if mask is not None else jnp.ones(
                     (b, spec.num_agents, spec.action_dim), bool))
@@ -334,9 +454,23 @@ class _Updater:
         updates, opt_state = self.opts.q.update(grads, opt_state, params.qnets)
         return optax.apply_updates(params.qnets, updates), opt_state, loss
 
-    def temperature_step(self, params: Params, opt_state, ent: Array):
-        """One temperature update toward the target entropy: ``(log_alpha, opt_state)``."""
-        grad = jax.grad(L.temperature_loss)(params.log_alpha, ent, self.target_entropy)
+    def entropy_target(self, mask):
+        """The per-agent entropy target: ``target_entropy_ratio x log(legal actions)`` of each
+        replayed state (``[B, N]``, masks ``[B, N, n]``) where the ratio is set, else the
+        constant target (a float)."""
+        c = self.config
+        if c.target_entropy_ratio is None or not self.spec.discrete:
+            return self.target_entropy
+        legal = (jnp.full(mask.shape[:-1], self.spec.action_dim, jnp.float32) if mask is None
+                 else jnp.sum(mask, axis=-1).astype(jnp.float32))
+        return c.target_entropy_ratio * jnp.log(jnp.maximum(legal, 1.0))
+
+    def temperature_step(self, params: Params, opt_state, ent: Array, target=None):
+        """One temperature update toward the target entropy (``target``: a float, or
+        ``[B, N]`` per state and agent; ``None``: the config's constant):
+        ``(log_alpha, opt_state)``."""
+        target = self.target_entropy if target is None else target
+        grad = jax.grad(L.temperature_loss)(params.log_alpha, ent, target)
         updates, opt_state = self.opts.alpha.update(grad, opt_state, params.log_alpha)
         return optax.apply_updates(params.log_alpha, updates), opt_state
 
@@ -381,7 +515,9 @@ class _Updater:
             else:
                 qnets, q_opt, q_loss = params.qnets, opt.q, jnp.zeros(())
             if c.learn_alpha:
-                log_alpha, t_opt = self.temperature_step(params, opt.alpha, ent)
+                target = (None if c.target_entropy_ratio is None else
+                          self.entropy_target(self.masks(batch, "")))
+                log_alpha, t_opt = self.temperature_step(params, opt.alpha, ent, target)
                 if c.mi_warmup_updates:  # the temperature waits for the end of the warm-up
                     log_alpha, t_opt = jax.tree.map(
                         lambda new, old: jnp.where(warmup, old, new), (log_alpha, t_opt),
@@ -511,6 +647,28 @@ def _summarize(step_metrics: dict, iteration, config: VM3ACConfig, wins: bool) -
     return out
 
 
+def _check_sequence_options(config: VM3ACConfig, env, vec) -> None:
+    """The options that need episodes of several steps, refused where the env has none."""
+    if config.obs_history == 1 and config.n_step == 1:
+        return
+    from infomarl.envs.matrix_game import MatrixGame
+
+    if isinstance(env, MatrixGame):
+        raise ValueError(f"`obs_history` ({config.obs_history}) and `n_step` "
+                         f"({config.n_step}) need episodes of several steps; every episode of "
+                         f"a MatrixGame is one step (no earlier observation or later reward "
+                         f"to use): leave both at 1")
+    if vec.host:
+        raise ValueError("`obs_history` > 1 and `n_step` > 1 need a JAX env (their replay "
+                         "keeps sequences of one env's steps); a host PettingZoo env has "
+                         "`num_envs` = 1 and no sequence replay here")
+    seq_len = config.obs_history - 1 + config.n_step
+    if -(-config.buffer_size // config.num_envs) <= seq_len:
+        raise ValueError(f"`buffer_size` ({config.buffer_size}) must hold more than "
+                         f"obs_history - 1 + n_step = {seq_len} steps of each of the "
+                         f"{config.num_envs} envs")
+
+
 def make_trainer(config: VM3ACConfig, env) -> Trainer:
     """Build the chunked training functions for ``env``.
 
@@ -532,12 +690,28 @@ def make_trainer(config: VM3ACConfig, env) -> Trainer:
     fbx = _flashbax()
     vec = vectorize(env, config.num_envs)
     spec = vec.spec
-    buffer = fbx.make_item_buffer(max_length=config.buffer_size, min_length=config.batch_size,
-                                  sample_batch_size=config.batch_size, add_sequences=False,
-                                  add_batches=True)
-    opts = Optimizers.build(config)
-    updater = _Updater(config, spec, opts)
+    _check_sequence_options(config, env, vec)
     e, c = config.num_envs, config
+    hist, seq = config.obs_history, config.obs_history > 1 or config.n_step > 1
+    if seq:  # sequences of one env's consecutive steps: frame histories and n-step returns
+        seq_len = hist - 1 + config.n_step
+        buffer = fbx.make_trajectory_buffer(
+            add_batch_size=e, sample_batch_size=config.batch_size,
+            sample_sequence_length=seq_len, period=1,
+            min_length_time_axis=max(seq_len, -(-config.batch_size // e)),
+            max_length_time_axis=max(-(-config.buffer_size // e), seq_len + 1))
+    else:
+        buffer = fbx.make_item_buffer(max_length=config.buffer_size,
+                                      min_length=config.batch_size,
+                                      sample_batch_size=config.batch_size, add_sequences=False,
+                                      add_batches=True)
+    opts = Optimizers.build(config)
+    if config.learner == "maddpg":  # the same critics, replay and loop; its own steps
+        from infomarl.policies.maddpg import Updater as MADDPGUpdater
+
+        updater = MADDPGUpdater(config, spec, opts)
+    else:
+        updater = _Updater(config, spec, opts)
     start_iters = -(-config.learning_starts // e)
     wins = bool(vec.reports_wins)
     n, o = spec.num_agents, spec.obs_dim
@@ -552,15 +726,27 @@ def make_trainer(config: VM3ACConfig, env) -> Trainer:
     if spec.action_masks:
         template["mask"] = jnp.ones((n, spec.action_dim), bool)
         template["next_mask"] = jnp.ones((n, spec.action_dim), bool)
+    if seq:
+        template["done"] = jnp.zeros((), jnp.float32)
 
-    def sample(buffer_state, key):
-        """A replayed batch, with the critic's states."""
+    def sample(buffer_state, key, reward_stats=None):
+        """A replayed batch, with the critic's states (rewards over the return's scale with
+        ``normalize_reward``)."""
         batch = buffer.sample(buffer_state, key).experience
-        if spec.world_state:
-            return batch
-        b = batch["obs"].shape[0]
-        return {**batch, "state": batch["obs"].reshape(b, -1),
-                "next_state": batch["next_obs"].reshape(b, -1)}
+        if seq:
+            batch = sequence_batch(batch, history=hist, n_step=c.n_step, gamma=c.gamma,
+                                   world_state=spec.world_state)
+        elif not spec.world_state:
+            b = batch["obs"].shape[0]
+            batch = {**batch, "state": batch["obs"].reshape(b, -1),
+                     "next_state": batch["next_obs"].reshape(b, -1)}
+        if reward_stats is not None:
+            batch = {**batch, "reward": batch["reward"] / reward_stats.scale()}
+        return batch
+
+    def actor_input(obs, frames):
+        """What the actors read: ``obs [E, N, O]`` or the frames ``[E, N, H * O]``."""
+        return obs if frames is None else frames.reshape(frames.shape[:2] + (-1,))
 
     def behaviour(key, policy, obs, mask, explore):
         """Actions of every env: ``(stored [E, ...], env actions [E, ...])``."""
@@ -573,19 +759,24 @@ def make_trainer(config: VM3ACConfig, env) -> Trainer:
                 rnd = jax.random.categorical(key_u, jnp.where(m, 0.0, MASK_LOGIT))
                 index = jnp.where(explore, rnd, smp.index).astype(jnp.int32)
                 return index, index
-            smp = sample_actions(key_a, policy, ob, z)
+            if c.learner == "maddpg":
+                from infomarl.policies.maddpg import explore as maddpg_explore
+
+                act_enc = maddpg_explore(key_a, policy, ob, c.exploration_noise)
+            else:
+                act_enc = sample_actions(key_a, policy, ob, z).enc
             rnd = jax.random.uniform(key_u, (n, spec.action_dim), minval=-1.0, maxval=1.0)
-            enc = jnp.where(explore, rnd, smp.enc)
+            enc = jnp.where(explore, rnd, act_enc)
             return enc, policy.to_env(enc, None)
 
         return jax.vmap(one)(jax.random.split(key, obs.shape[0]), obs, mask)
 
-    def learn(key, params, opt, buffer_state, allowed, iteration):
+    def learn(key, params, opt, buffer_state, allowed, iteration, reward_stats):
         def body(carry, xs):
             params, opt = carry
             k, u = xs
             key_sample, key_update = jax.random.split(k)
-            batch = sample(buffer_state, key_sample)
+            batch = sample(buffer_state, key_sample, reward_stats)
             count = iteration * c.updates_per_step + u
             learned = (iteration - start_iters) * c.updates_per_step + u  # updates before it
             warm = c.mi_warmup_updates
@@ -607,7 +798,8 @@ def make_trainer(config: VM3ACConfig, env) -> Trainer:
         def skip(args):
             params, _ = args
             zeros = {k: jnp.zeros((), jnp.float32) for k in (*LOSS_NAMES, "actor_updates")}
-            zeros["alpha"] = jnp.exp(params.log_alpha).astype(jnp.float32)
+            if c.learner != "maddpg":
+                zeros["alpha"] = jnp.exp(params.log_alpha).astype(jnp.float32)
             return (*args, zeros)
 
         ok = allowed & buffer.can_sample(buffer_state)
@@ -617,14 +809,19 @@ def make_trainer(config: VM3ACConfig, env) -> Trainer:
         key_params, key_run, key_reset = jax.random.split(key, 3)
         params = init_params(key_params, config, spec)
         env_state, obs, state_vec, mask = vec.reset(key_reset)
+        frames = None
+        if hist > 1:
+            frames = stack_frames(jnp.zeros((e, n, hist, o), jnp.float32), obs, True)
+        stats = RewardStats.init(e) if c.normalize_reward else None
         return TrainState(params, opts.init(params), buffer.init(template), env_state, obs,
                           state_vec, mask, jnp.zeros(e, jnp.float32), key_run,
-                          jnp.zeros((), jnp.int32))
+                          jnp.zeros((), jnp.int32), frames, stats)
 
     def iteration(state: TrainState, _):
         key, key_act, key_step, key_learn = jax.random.split(state.key, 4)
         explore = state.iteration < start_iters
-        stored, env_actions = behaviour(key_act, state.params.policy, state.obs, state.mask,
+        stored, env_actions = behaviour(key_act, state.params.policy,
+                                        actor_input(state.obs, state.frames), state.mask,
                                         explore)
         st = vec.step(key_step, state.env_state, env_actions)
         if c.bootstrap == "truncation":
@@ -639,17 +836,26 @@ def make_trainer(config: VM3ACConfig, env) -> Trainer:
             item["state"], item["next_state"] = state.state_vec, st.next_state_vec
         if spec.action_masks:
             item["mask"], item["next_mask"] = state.mask, st.next_mask
+        if seq:
+            item["done"] = st.done
         # The buffer's dtypes (float32 / int32), also under JAX_ENABLE_X64.
         item = jax.tree.map(lambda x, t: jnp.asarray(x).astype(t.dtype), item, template)
-        buffer_state = buffer.add(state.buffer, item)
+        if seq:  # one time step of every env
+            buffer_state = buffer.add(state.buffer, jax.tree.map(lambda x: x[:, None], item))
+        else:
+            buffer_state = buffer.add(state.buffer, item)
         ep_ret = state.episode_return + st.reward
         returns_done = jnp.sum(jnp.where(st.done, ep_ret, 0.0))
         ep_ret = jnp.where(st.done, 0.0, ep_ret)
+        stats = state.reward_stats
+        if stats is not None:
+            stats = stats.update(item["reward"], st.done, c.gamma)
         params, opt, losses = learn(key_learn, state.params, state.opt, buffer_state,
-                                    ~explore, state.iteration)
+                                    ~explore, state.iteration, stats)
         learned = (~explore & buffer.can_sample(buffer_state)).astype(jnp.float32)
+        frames = None if state.frames is None else stack_frames(state.frames, st.obs, st.done)
         new = TrainState(params, opt, buffer_state, st.env_state, st.obs, st.state_vec,
-                         st.mask, ep_ret, key, state.iteration + 1)
+                         st.mask, ep_ret, key, state.iteration + 1, frames, stats)
         metrics = {"episodes": jnp.sum(st.done).astype(jnp.float32),
                    "return_sum": returns_done, "wins": jnp.sum(st.won).astype(jnp.float32),
                    "learned": learned, **losses}
@@ -661,7 +867,7 @@ def make_trainer(config: VM3ACConfig, env) -> Trainer:
         key, key_diag, key_sample = jax.random.split(state.key, 3)
 
         def diag(_):
-            batch = sample(state.buffer, key_sample)
+            batch = sample(state.buffer, key_sample, state.reward_stats)
             return updater.diagnostics(key_diag, state.params, batch)
 
         def none(_):
@@ -674,7 +880,7 @@ def make_trainer(config: VM3ACConfig, env) -> Trainer:
         key, key_sample, key_cands = jax.random.split(state.key, 3)
 
         def pick(_):
-            batch = sample(state.buffer, key_sample)
+            batch = sample(state.buffer, key_sample, state.reward_stats)
             return choose_latent(key_cands, state.params, batch, spec, c)
 
         policy = jax.lax.cond(buffer.can_sample(state.buffer), pick,
