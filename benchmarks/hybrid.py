@@ -1,79 +1,210 @@
-"""Hybrid information-driven MARL, measured: the learned decision layer vs fixed policies.
+"""Hybrid information-driven MARL, measured: batched speed, the task's headroom with rules,
+and the learned decision layer against every fixed and tuned rule.
 
-Trains the decision layer (``HybridPlumeSearch`` on the ``default`` scenario, 3 agents x 128
-particles, 60 low-level steps = 12 decisions of 5 steps) with MASAC and VM3-AC for
-``HYBRID_STEPS`` decisions per seed (default 2400, 4 envs in parallel), then evaluates each
-learned policy (deterministic, ``z = 0``) and the fixed high-level policies — always
-``COMMUNICATE`` (the pure heuristic with sharing), always ``FOLLOW`` (no communication),
-always ``HOLD``, random decisions — on the same ``HYBRID_EPISODES`` (default 20) seeded
-releases of the ``default`` and ``sparse`` scenarios. Writes ``hybrid_eval.{json,md,png}``
-and the learning curves under ``HYBRID_OUT`` (default ``benchmarks/out/hybrid``) and prints
-one JSON line: per scenario and policy the final error (m), steps to a 5 m estimate, energy,
-messages, exposure and return (the learner's objective; means with 95 % intervals), plus
-the training cost per decision.
+``python -m benchmarks.hybrid [--parts speed,headroom,train,evaluate] [--task battery]``
+
+- ``speed``: env-decisions/s and agent-decisions/s of batches of 1, 8 and 32 hybrid envs,
+  the env alone (random decisions, ``VectorEnv`` steps in a scan) and inside MASAC training
+  (its chunk: every env's step plus one update per iteration), on the ``paper`` task (the
+  setting of the earlier measurements) and on ``--task``.
+- ``headroom``: :func:`infomarl.experiments.hybrid.headroom` on ``--task`` (every rule family
+  tuned on ``HYBRID_TRAIN`` training releases, then ``HYBRID_TEST`` held-out releases):
+  paired comparisons against always-``FOLLOW`` and always-``COMMUNICATE``, the Pareto
+  frontier, the hindsight bound; also the reward ranking check (return against the
+  objective over the held-out rules) for the task's reward and for the paper's schedule.
+- ``train``: VM3-AC and MASAC, ``HYBRID_SEEDS`` seeds of ``HYBRID_DECISIONS`` decisions each.
+- ``evaluate``: the trained layers on the held-out releases against every rule (tuned
+  parameters from the headroom part's JSON).
+
+Writes JSON and figures under ``HYBRID_OUT`` (default ``benchmarks/out/hybrid``) and prints
+one JSON line.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import time
 from pathlib import Path
 
 import jax
+import numpy as np
+from scipy import stats
 
 from benchmarks._common import emit
-from infomarl.experiments.hybrid import (
-    FIXED_POLICIES,
-    HybridTask,
-    evaluate_policies,
-    learned_policy,
-    make_hybrid_env,
-    markdown_table,
-    plot_hybrid_eval,
-    run_train_hybrid,
-)
-from infomarl.experiments.train import load_policy
-from infomarl.tree import take
 
-STEPS = int(os.environ.get("HYBRID_STEPS", 2400))
-EPISODES = int(os.environ.get("HYBRID_EPISODES", 20))
 OUT = Path(os.environ.get("HYBRID_OUT", "benchmarks/out/hybrid"))
-ALGOS = tuple(os.environ.get("HYBRID_ALGOS", "masac,vm3ac").split(","))
-SCENARIOS = tuple(os.environ.get("HYBRID_SCENARIOS", "default,sparse").split(","))
+TRAIN = int(os.environ.get("HYBRID_TRAIN", 64))
+TEST = int(os.environ.get("HYBRID_TEST", 128))
+SEEDS = int(os.environ.get("HYBRID_SEEDS", 3))
+DECISIONS = int(os.environ.get("HYBRID_DECISIONS", 100_000))
 
 
-def main() -> None:
-    task = HybridTask()
-    training, learned = {}, {}
-    for algo in ALGOS:
-        start = time.perf_counter()
-        summary = run_train_hybrid(algo, out=OUT / algo, steps=STEPS, seeds=1, task=task)
-        seconds = time.perf_counter() - start
-        hist = summary["history"]
-        training[algo] = {"seconds": seconds, "decisions": summary["env_steps_per_seed"],
-                          "seconds_per_decision": seconds / max(summary["env_steps_per_seed"],
-                                                                1),
-                          "first_return": next((h["mean_return"][0] for h in hist
-                                                if h["mean_return"][0] is not None), None),
-                          "final_return": summary["final_mean_return_per_seed"][0]}
-        policy, _, _ = load_policy(OUT / algo)
-        learned[f"learned ({algo})"] = learned_policy(take(policy, 0))
-    results = {}
-    for scenario in SCENARIOS:
-        env = make_hybrid_env(task, scenario)
-        policies = learned | {p: p for p in FIXED_POLICIES}
-        results[scenario] = evaluate_policies(jax.random.key(0), env, policies, EPISODES,
-                                              scenario=scenario)
+def speed(task_name: str) -> dict:
+    """Decisions per second of batched hybrid envs, alone and inside training."""
+    from infomarl.envs.spec import vectorize
+    from infomarl.experiments.hybrid import get_task, hybrid_learner_config, make_hybrid_env
+    from infomarl.policies import vm3ac
+
+    out = {}
+    for name in dict.fromkeys(("paper", task_name)):
+        env = make_hybrid_env(get_task(name))
+        a, m = env.num_agents, env.num_macro_steps
+        rows = {}
+        for e in (1, 8, 32):
+            venv = vectorize(env, e)
+            st = jax.jit(venv.reset)(jax.random.key(0))[0]
+
+            @jax.jit
+            def run(key, st, venv=venv, e=e, a=a, m=m):
+                def body(st, k):
+                    acts = jax.random.randint(k, (e, a), 0, 4)
+                    return venv.step(k, st, acts).env_state, None
+                return jax.lax.scan(body, st, jax.random.split(key, m))[0]
+
+            jax.block_until_ready(run(jax.random.key(1), st))
+            times = []
+            for r in range(3):
+                t = time.perf_counter()
+                jax.block_until_ready(run(jax.random.key(2 + r), st))
+                times.append(time.perf_counter() - t)
+            alone = m * e / min(times)
+            cfg = hybrid_learner_config("masac", env, m * e * 8,
+                                        {"num_envs": e, "updates_per_step": 1,
+                                         "learning_starts": m * e, "batch_size": 64})
+            trainer = vm3ac.make_trainer(cfg, env)
+            init, chunk = jax.jit(trainer.init), jax.jit(trainer.chunk)
+            state = init(jax.random.key(0))
+            for _ in range(2):  # past the warm-up: updates run
+                state, _ = chunk(state)
+            jax.block_until_ready(state)
+            times = []
+            for _ in range(3):
+                t = time.perf_counter()
+                state, _ = chunk(state)
+                jax.block_until_ready(state)
+                times.append(time.perf_counter() - t)
+            training = cfg.steps_per_chunk * e / min(times)
+            rows[e] = {"env_decisions_per_s": alone, "agent_decisions_per_s": alone * a,
+                       "training_env_decisions_per_s": training,
+                       "training_agent_decisions_per_s": training * a}
+            print(f"speed {name} E={e}: {rows[e]}", flush=True)
+        out[name] = rows
+    return out
+
+
+def ranking(result: dict, reward) -> dict:
+    """Return against objective over the held-out rules (the episodes of ``result``)."""
+    eps = result["episodes"]
+    names = list(eps)
+    ret = np.array([np.mean(eps[n]["return"]) for n in names])
+    obj = np.array([np.mean(eps[n]["objective"]) for n in names])
+    rho = stats.spearmanr(ret, -obj).statistic
+    best_return = names[int(np.argmax(ret))]
+    return {"spearman": float(rho), "best_by_return": best_return,
+            "best_by_objective": names[int(np.argmin(obj))]}
+
+
+def paper_schedule_ranking(task_name: str, tuned: dict) -> dict:
+    """The same held-out rules scored by the paper's reward (objective at the task's
+    prices): does its return rank them as the objective does?"""
+    from infomarl.experiments.hybrid import (
+        FIXED_POLICIES,
+        _tuned_rules,
+        get_task,
+        make_hybrid_env,
+        release_sources,
+        run_episodes,
+    )
+    from infomarl.policies.hybrid import HybridRewardConfig
+
+    task = get_task(task_name)
+    paper = task.replace(reward={**task.reward, **{
+        k: v for k, v in HybridRewardConfig.paper().__dict__.items()
+        if k in ("information", "error", "schedule", "error_term", "gain")}})
+    env = make_hybrid_env(paper)
+    rules = {p: p for p in FIXED_POLICIES} | _tuned_rules(task, tuned, 0, 0, False)
+    test = release_sources(jax.random.fold_in(jax.random.key(0), 1), min(TEST, 64),
+                           task.scenario)
+    eps = run_episodes(env, rules, *test)
+    # The objective at the task's own prices, recomputed from the same episodes.
+    cfg = task.reward_config
+    for n in rules:
+        eps[n]["objective"] = (cfg.error * eps[n]["final_error"]
+                               + (cfg.energy * eps[n]["energy"] + cfg.exposure
+                                  * eps[n]["exposure"] + cfg.loss * eps[n]["lost"])
+                               / task.num_agents)
+    return ranking({"episodes": {n: eps[n] for n in rules}}, cfg)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.hybrid")
+    parser.add_argument("--parts", default="speed,headroom")
+    parser.add_argument("--task", default="battery")
+    parser.add_argument("--algos", default="vm3ac,masac",
+                        help="the learners of the train part (comma-separated)")
+    args = parser.parse_args(argv if argv is not None else [])
+    from infomarl.experiments.hybrid import (
+        get_task,
+        headroom,
+        markdown_table,
+        plot_pareto,
+        plot_timeline,
+        run_evaluate_hybrid,
+        run_train_hybrid,
+    )
+
+    parts = args.parts.split(",")
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "hybrid_eval.json").write_text(json.dumps({"results": results,
-                                                      "training": training}, indent=1))
-    (OUT / "hybrid_eval.md").write_text(markdown_table(results))
-    plot_hybrid_eval(OUT / "hybrid_eval.png", results)
-    print(markdown_table(results))
-    emit("hybrid", {"task": task.__dict__, "steps_per_seed": STEPS, "episodes": EPISODES,
-                    "training": training, "results": results})
+    figures = {"task": args.task}
+    if "speed" in parts:
+        figures["speed"] = speed(args.task)
+        (OUT / "speed.json").write_text(json.dumps(figures["speed"], indent=1))
+    head_file = OUT / f"headroom_{args.task}.json"
+    if "headroom" in parts:
+        res = headroom(args.task, train_episodes=TRAIN, test_episodes=TEST)
+        res["ranking"] = ranking(res, get_task(args.task).reward_config)
+        res["paper_schedule_ranking"] = paper_schedule_ranking(args.task, res["tuned"])
+        head_file.write_text(json.dumps(res, indent=1))
+        plot_pareto(OUT / f"headroom_{args.task}.png", res["summary"],
+                    title=f"{args.task}: rules tuned on {TRAIN} releases, {TEST} held out")
+        shown = ["heuristic alone", "heuristic+communicate", res["best_state_dependent"]]
+        plot_timeline(OUT / f"headroom_{args.task}_timeline.png",
+                      {n: {k: np.asarray(v) for k, v in res["traces"][n].items()}
+                       for n in shown})
+        (OUT / f"headroom_{args.task}.md").write_text(markdown_table({args.task:
+                                                                      res["summary"]}))
+        figures["headroom"] = {k: res[k] for k in (
+            "best_state_dependent", "best_dominates_constants", "dominating_rules",
+            "pareto_front", "hindsight", "ranking", "paper_schedule_ranking", "seconds")}
+        figures["headroom"]["best"] = res["summary"][res["best_state_dependent"]]
+        figures["headroom"]["best_vs"] = res["comparisons"][res["best_state_dependent"]]
+        for ref in ("heuristic alone", "heuristic+communicate"):
+            figures["headroom"][ref] = res["summary"][ref]
+    algos = args.algos.split(",")
+    runs = [OUT / f"train_{args.task}_{algo}" for algo in ("vm3ac", "masac")]
+    if "train" in parts:
+        figures["train"] = {}
+        for algo, run in zip(("vm3ac", "masac"), runs, strict=True):
+            if algo not in algos:
+                continue
+            summary = run_train_hybrid(algo, out=run, steps=DECISIONS, seeds=SEEDS,
+                                       task=args.task, resume=(run / "checkpoint.json").exists())
+            figures["train"][algo] = {k: summary[k] for k in (
+                "seconds", "decisions_per_second", "env_steps_per_seed", "curves")}
+    if "evaluate" in parts:
+        tuned = json.loads(head_file.read_text())["tuned"] if head_file.exists() else None
+        res = run_evaluate_hybrid([r for r in runs if r.exists()], episodes=TEST,
+                                  out=OUT / f"eval_{args.task}", tuned=tuned)
+        figures["evaluate"] = {k: res[k] for k in ("best_rule", "rules_pareto_front",
+                                                   "learned_on_or_beyond_front",
+                                                   "comparisons")}
+        figures["evaluate"]["learned"] = {n: res["summary"][n] for n in res["comparisons"]}
+    emit("hybrid", figures)
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    main(sys.argv[1:])

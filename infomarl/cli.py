@@ -63,9 +63,16 @@ def build_parser() -> argparse.ArgumentParser:
                          "information heuristic (HybridPlumeSearch), trained with --algo")
     tr.add_argument("--env", default=None, help=env_help + " (not with hybrid)")
     tr.add_argument("--algo", default="vm3ac", help="hybrid only: vm3ac (default) or masac")
+    tr.add_argument("--task", default="battery",
+                    help="hybrid only: the named task, battery (default) or paper")
     tr.add_argument("--task-kwargs", default="{}", metavar="JSON",
-                    help="hybrid only: HybridTask fields, a JSON object (e.g. "
-                         "'{\"num_agents\": 3, \"scenario\": \"default\"}')")
+                    help="hybrid only: HybridTask fields over the named task's, a JSON object "
+                         "(e.g. '{\"num_agents\": 4, \"reward\": {\"energy\": 2}}')")
+    tr.add_argument("--eval-every", type=int, default=10, metavar="CHUNKS",
+                    help="hybrid only: chunks between validation evaluations and checkpoints "
+                         "(default 10)")
+    tr.add_argument("--eval-episodes", type=int, default=32,
+                    help="hybrid only: validation releases per evaluation (default 32)")
     tr.add_argument("--env-kwargs", default="{}", metavar="JSON",
                     help="constructor arguments of the env, a JSON object")
     tr.add_argument("--steps", type=int, default=10_000,
@@ -74,8 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=int, default=0, help="base PRNG seed (default 0)")
     tr.add_argument("--out", default="results", help="output folder (default results/)")
     tr.add_argument("--resume", action="store_true", help="continue from OUT's checkpoint")
-    tr.add_argument("--checkpoint-every", type=int, default=10, metavar="CHUNKS",
-                    help="chunks between checkpoints (default 10)")
+    tr.add_argument("--checkpoint-every", type=int, default=None, metavar="CHUNKS",
+                    help="chunks between checkpoints (default 10; hybrid: --eval-every)")
     tr.add_argument("--learner-kwargs", default="{}", metavar="JSON",
                     help="VM3ACConfig overrides of the env family's preset, a JSON object "
                          "(e.g. '{\"batch_size\": 64, \"mi_bound\": \"paper\"}')")
@@ -85,10 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
         "evaluate", help="evaluate a trained policy with decentralized execution",
         description="Runs every seed's policy for EPISODES episodes; prints and writes "
                     "OUT/evaluation.json (mean per-agent return with a 95%% interval).")
-    ev.add_argument("checkpoint", help="a train OUT folder, or its policy.json; or the word "
-                                       "hybrid followed by a `train hybrid` OUT folder")
-    ev.add_argument("hybrid_checkpoint", nargs="?", default=None, metavar="CHECKPOINT",
-                    help=argparse.SUPPRESS)
+    ev.add_argument("checkpoint", nargs="+", metavar="CHECKPOINT",
+                    help="a train OUT folder, or its policy.json; or the word hybrid "
+                         "followed by one or more `train hybrid` OUT folders of one task")
     ev.add_argument("--env", default=None, help=env_help + " (not with hybrid)")
     ev.add_argument("--env-kwargs", default="{}", metavar="JSON",
                     help="constructor arguments of the env, a JSON object")
@@ -96,6 +102,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--mode", default="zero", choices=("zero", "best", "shared", "sample"),
                     help="latent at execution: z = 0 (default), the critic-chosen z* (best), "
                          "a shared-seed sequence, or sampled (the training behaviour)")
+    ev.add_argument("--tune-episodes", type=int, default=None,
+                    help="hybrid only: training releases the rules are tuned on (default 64)")
+    ev.add_argument("--tuned", default=None, metavar="FILE",
+                    help="hybrid only: tuned rule parameters (the headroom benchmark's "
+                         "tuned.json) instead of tuning")
     ev.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     ev.add_argument("--out", default="results", help="output folder (default results/)")
 
@@ -142,19 +153,30 @@ def _positive(parser, name, value):
 
 
 def _train_hybrid(parser, args) -> int:
-    from infomarl.experiments.hybrid import ALGOS, HybridTask, run_train_hybrid
+    from dataclasses import asdict
+
+    from infomarl.experiments.hybrid import ALGOS, HybridTask, get_task, run_train_hybrid
 
     if args.algo not in ALGOS:
-        parser.error(f"--algo must be one of {ALGOS}, got {args.algo!r}")
+        parser.error(f"unknown --algo {args.algo!r}; choose from {ALGOS}")
     if args.env is not None:
         parser.error("--env is not used by `train hybrid` (the env is HybridPlumeSearch; "
-                     "set it with --task-kwargs)")
+                     "choose it with --task and --task-kwargs)")
+    if args.checkpoint_every is not None:
+        parser.error("--checkpoint-every is not used by `train hybrid` (it checkpoints at "
+                     "every validation, --eval-every)")
+    for name in ("--eval-every", "--eval-episodes"):
+        _positive(parser, name, getattr(args, name.strip("-").replace("-", "_")))
     try:
-        task = HybridTask.from_dict(_json_object(parser, "--task-kwargs", args.task_kwargs))
+        task = get_task(args.task)
+        changes = _json_object(parser, "--task-kwargs", args.task_kwargs)
+        if isinstance(changes.get("reward"), dict):  # prices over the task's own
+            changes["reward"] = {**task.reward, **changes["reward"]}
+        task = HybridTask.from_dict({**asdict(task), **changes})
         summary = run_train_hybrid(
             args.algo, out=args.out, steps=args.steps, seeds=args.seeds, seed=args.seed,
             task=task, learner=_json_object(parser, "--learner-kwargs", args.learner_kwargs),
-            resume=args.resume, checkpoint_every=args.checkpoint_every,
+            resume=args.resume, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
             progress=not args.no_progress)
     except (ValueError, TypeError, ImportError) as err:
         parser.error(str(err))
@@ -169,21 +191,27 @@ def _train_hybrid(parser, args) -> int:
 def _evaluate_hybrid(parser, args) -> int:
     from pathlib import Path
 
-    if args.hybrid_checkpoint is None:
+    runs = args.checkpoint[1:]
+    if not runs:
         parser.error("`evaluate hybrid` needs the CHECKPOINT of a `train hybrid` run")
     if args.env is not None:
         parser.error("--env is not used by `evaluate hybrid` (the task is in the checkpoint)")
-    if not Path(args.hybrid_checkpoint).exists():
-        parser.error(f"no checkpoint at {args.hybrid_checkpoint!r}")
+    for run in runs:
+        if not Path(run).exists():
+            parser.error(f"no checkpoint at {run!r}")
+    tune_episodes = 64 if args.tune_episodes is None else args.tune_episodes
+    _positive(parser, "--tune-episodes", tune_episodes)
+    if args.tuned is not None and not Path(args.tuned).is_file():
+        parser.error(f"--tuned: no file at {args.tuned!r}")
     if args.mode not in ("zero", "best"):
         parser.error(f"`evaluate hybrid` runs the learned policy deterministically with z = 0 "
                      f"(--mode zero) or z* (--mode best), got --mode {args.mode!r}")
     from infomarl.experiments.hybrid import run_evaluate_hybrid
 
     try:
-        summary = run_evaluate_hybrid(args.hybrid_checkpoint, episodes=args.episodes,
-                                      out=args.out, seed=args.seed,
-                                      z=args.mode)
+        summary = run_evaluate_hybrid(runs, episodes=args.episodes, out=args.out,
+                                      seed=args.seed, z=args.mode, tuned=args.tuned,
+                                      train_episodes=tune_episodes)
     except (ValueError, TypeError, ImportError) as err:
         parser.error(str(err))
     print(summary["table"])
@@ -308,8 +336,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {summary['figure']}")
         return 0
     if args.command == "train":
-        for name in ("--steps", "--seeds", "--checkpoint-every"):
+        for name in ("--steps", "--seeds"):
             _positive(parser, name, getattr(args, name.strip("-").replace("-", "_")))
+        if args.checkpoint_every is not None:
+            _positive(parser, "--checkpoint-every", args.checkpoint_every)
         from pathlib import Path
 
         if Path(args.out).exists() and not Path(args.out).is_dir():
@@ -324,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
             algorithm=args.algorithm, env=args.env,
             env_kwargs=_json_object(parser, "--env-kwargs", args.env_kwargs),
             steps=args.steps, seeds=args.seeds, out=args.out, resume=args.resume,
-            checkpoint_every=args.checkpoint_every,
+            checkpoint_every=10 if args.checkpoint_every is None else args.checkpoint_every,
             learner=_json_object(parser, "--learner-kwargs", args.learner_kwargs),
             seed=args.seed, progress=not args.no_progress)
         try:
@@ -345,16 +375,20 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "evaluate":
         _positive(parser, "--episodes", args.episodes)
-        if args.checkpoint == "hybrid":
+        if args.checkpoint[0] == "hybrid":
             return _evaluate_hybrid(parser, args)
-        if args.hybrid_checkpoint is not None:
-            parser.error(f"unexpected argument {args.hybrid_checkpoint!r}")
+        if len(args.checkpoint) > 1:
+            parser.error(f"unexpected arguments {args.checkpoint[1:]} (more than one "
+                         "CHECKPOINT is for `evaluate hybrid`)")
+        for name in ("--tune-episodes", "--tuned"):
+            if getattr(args, name.strip("-").replace("-", "_")) is not None:
+                parser.error(f"{name} is for `evaluate hybrid` only")
         if args.env is None:
             parser.error("--env is required (except for `evaluate hybrid`)")
         from infomarl.experiments.train import run_evaluate
 
         try:
-            summary = run_evaluate(args.checkpoint, args.env, episodes=args.episodes,
+            summary = run_evaluate(args.checkpoint[0], args.env, episodes=args.episodes,
                                    out=args.out, mode=args.mode, seed=args.seed,
                                    env_kwargs=_json_object(parser, "--env-kwargs",
                                                            args.env_kwargs))

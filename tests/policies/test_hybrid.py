@@ -13,10 +13,15 @@ from infomarl.policies.hybrid import (
     COMMUNICATE,
     FOLLOW,
     HOLD,
+    OBS_FEATURES,
     QUIET,
+    ConstantRule,
     HybridPlumeSearch,
     HybridRewardConfig,
+    RandomRule,
+    ThresholdRule,
     normalized_entropy,
+    stack_rules,
 )
 
 SOURCE = SourceParams(30.0, 50.0, 0.5)
@@ -31,7 +36,7 @@ def make_env(communication="full", comm_range=30.0, start=START, **kwargs):
     return HybridPlumeSearch(base, cost_weight_motion(), macro_steps=5, **kwargs)
 
 
-ENV = make_env()
+ENV = make_env(reward=HybridRewardConfig.paper())
 MACRO = jax.jit(lambda k, s, d: ENV.macro_step(k, s, d))
 LOW = jax.jit(lambda k, b, d: ENV.low_level_step(k, b, d))
 
@@ -46,9 +51,17 @@ def test_spaces_and_observations():
     assert ENV.action_space("agent_0").n == 4 and ENV.num_macro_steps == 2
     for agent in ENV.agents:
         assert obs[agent].shape == (ENV.obs_size,) and obs[agent].dtype == jnp.float32
-        assert ENV.observation_space(agent).contains(obs[agent])
+        assert bool(jnp.all(jnp.isfinite(obs[agent])))
     np.testing.assert_allclose(obs["agent_0"][0], 1.0, atol=0.05)  # h = 1 at the prior
     np.testing.assert_array_equal(obs["agent_0"][-4:], 0.0)  # no decision yet
+    feats = dict(zip(OBS_FEATURES, np.asarray(obs["agent_0"]), strict=False))
+    # Nobody heard yet: the teammates' announced estimate is the prior's (centre, s.d. 28.9 m
+    # on the 100 m box), so they barely disagree: 64 prior draws put the agent's mean within
+    # a few m of the centre (s.e. 28.9 / 8 = 3.6 m per axis), log10(1 + 5 / 40) = 0.05.
+    assert feats["team_log_sd"] == pytest.approx(np.log10(100 / np.sqrt(12)), rel=1e-5)
+    assert 0.0 <= feats["disagreement"] < 0.1
+    assert feats["alive"] == 1.0 and feats["time_left"] == 1.0
+    assert feats["log_sd"] == pytest.approx(np.log10(100 / np.sqrt(12)), abs=0.1)
 
 
 @pytest.mark.slow
@@ -127,13 +140,16 @@ def _normalized_entropy(filters):
 
 
 @pytest.mark.parametrize("gain", ["filter", pytest.param("entropy", marks=pytest.mark.slow)])
-def test_reward_terms_against_a_hand_computation(gain):
-    env = ENV if gain == "filter" else make_env(reward=HybridRewardConfig(gain=gain))
+def test_paper_reward_terms_against_a_hand_computation(gain):
+    """The paper's schedule: information weighted by h, the error at every decision,
+    energy and exposure weighted by 1 - h."""
+    env = ENV if gain == "filter" else make_env(reward=HybridRewardConfig.paper(gain=gain))
     macro = MACRO if gain == "filter" else jax.jit(lambda k, s, d: env.macro_step(k, s, d))
     _, state = reset(env)
     decisions = jnp.array([COMMUNICATE, COMMUNICATE, FOLLOW])
     new, reward, infos, _ = macro(jax.random.key(5), state, decisions)
     cfg = env.reward
+    assert cfg.entropy_schedule and cfg.error_term == "level"
     h, h_new = _normalized_entropy(state.base.filters), _normalized_entropy(new.base.filters)
     # "entropy": the drop of the clipped Gaussian entropy (nats); "filter": the filter's KLs.
     measured = ((h - h_new) * (H_PRIOR - H_FLOOR) if gain == "entropy"
@@ -151,8 +167,40 @@ def test_reward_terms_against_a_hand_computation(gain):
 
 
 @pytest.mark.slow
+def test_fixed_prices_telescope_the_error():
+    """The default reward: fixed prices, the error's increase over the macro step, the
+    bounded entropy gain; over an episode the error terms sum to final - initial error."""
+    env = make_env()  # HybridRewardConfig(): fixed, telescoped, entropy gain
+    macro = jax.jit(lambda k, s, d: env.macro_step(k, s, d))
+    _, state = reset(env)
+    cfg = env.reward
+    assert not cfg.entropy_schedule and cfg.error_term == "telescoped"
+    e0 = np.asarray(env.base.estimate_error(state.base))
+    total = np.zeros(3)
+    for t, decisions in enumerate(([COMMUNICATE, FOLLOW, HOLD], [FOLLOW, QUIET, COMMUNICATE])):
+        h = _normalized_entropy(state.base.filters)
+        energy0, exposure0 = np.asarray(state.energy), np.asarray(state.exposure)
+        err0 = np.asarray(env.base.estimate_error(state.base))
+        state, reward, infos, _ = macro(jax.random.key(10 + t), state, jnp.array(decisions))
+        gain = (h - _normalized_entropy(state.base.filters)) * (H_PRIOR - H_FLOOR)
+        expected = (cfg.information * gain - cfg.error * (np.asarray(infos["estimate_error"])
+                                                           - err0)
+                    - (np.asarray(infos["energy"]) - energy0)
+                    - (np.asarray(infos["exposure"]) - exposure0))
+        np.testing.assert_allclose(reward, expected, rtol=1e-4, atol=1e-5)
+        total += np.asarray(reward) - cfg.information * gain
+    final = np.asarray(infos["estimate_error"])
+    np.testing.assert_allclose(
+        total, -(final - e0) - np.asarray(state.energy) - np.asarray(state.exposure),
+        rtol=1e-4, atol=1e-4)
+    objective = np.asarray(cfg.objective(final, state.energy, state.exposure, state.lost))
+    np.testing.assert_allclose(total, -(objective - e0), rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.slow
 def test_the_constant_schedule_weighs_every_term_fully():
-    cfg = HybridRewardConfig(schedule="constant")
+    cfg = HybridRewardConfig(schedule="constant", error_term="level", information=1.0,
+                             gain="filter")
     decisions = jnp.array([COMMUNICATE, COMMUNICATE, FOLLOW])
     const = make_env(reward=cfg)
     _, s2 = reset(const)
@@ -162,6 +210,127 @@ def test_the_constant_schedule_weighs_every_term_fully():
         r2, np.asarray(inf2["information_gain"]) - cfg.error * np.asarray(
             inf2["estimate_error"]) - np.asarray(inf2["energy"]) - np.asarray(inf2["exposure"]),
         rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_detection_loses_exposed_agents_and_charges_the_loss_once():
+    """With a detection rate so high that any exposure reveals, the agents that move or
+    talk are lost at their first step and act as QUIET afterwards; HOLD (no exposure) is
+    never revealed; the loss price is charged once, in the macro step of the loss."""
+    env = make_env(detection_rate=1e6)
+    macro = jax.jit(lambda k, s, d: env.macro_step(k, s, d))
+    _, state = reset(env)
+    state, reward, infos, trace = macro(jax.random.key(1), state,
+                                        jnp.array([FOLLOW, HOLD, COMMUNICATE]))
+    np.testing.assert_array_equal(state.lost, [True, False, True])
+    alive = np.asarray(trace["alive"])
+    np.testing.assert_array_equal(alive[:, 1], True)
+    np.testing.assert_array_equal(alive[:, [0, 2]], False)  # from the first step on
+    # A lost agent took its first step only: one reading, one move.
+    np.testing.assert_array_equal(state.base.sensed, [1, 5, 1])
+    cfg = env.reward
+    gain = np.asarray(state.gain)
+    err = np.asarray(infos["estimate_error"]) - np.asarray(env.base.estimate_error(
+        reset(env)[1].base))
+    expected = (cfg.information * gain - cfg.error * err - np.asarray(infos["energy"])
+                - np.asarray(infos["exposure"]) - cfg.loss * np.array([1.0, 0.0, 1.0]))
+    np.testing.assert_allclose(reward, expected, rtol=1e-4, atol=1e-4)
+    obs = env.observations(state)
+    np.testing.assert_array_equal(obs[:, OBS_FEATURES.index("alive")], [0.0, 1.0, 0.0])
+    before = state
+    state, reward2, _, _ = macro(jax.random.key(2), state, jnp.array([FOLLOW, HOLD, FOLLOW]))
+    pos, pos0 = np.asarray(state.base.positions), np.asarray(before.base.positions)
+    np.testing.assert_array_equal(pos[[0, 2]], pos0[[0, 2]])
+    np.testing.assert_array_equal(state.base.sensed, [1, 10, 1])
+    assert float(reward2[0]) == 0.0 and float(reward2[2]) == 0.0  # nothing more to charge
+
+
+@pytest.mark.slow
+def test_an_energy_budget_ends_an_agent():
+    """An agent that spends its budget is down for the rest of the episode (QUIET): it never
+    spends more than the budget plus one step's energy, and it is not charged as lost."""
+    budget = 0.1
+    env = make_env(energy_budget=budget)
+    macro = jax.jit(lambda k, s, d: env.macro_step(k, s, d))
+    _, state = reset(env)
+    state, _, infos, trace = macro(jax.random.key(3), state,
+                                   jnp.array([COMMUNICATE, FOLLOW, HOLD]))
+    cfg = env.reward
+    step_max = cfg.move_energy * 2.0 + cfg.sense_energy + cfg.transmit_energy * 4
+    energy = np.asarray(state.energy)
+    assert energy[0] < budget + step_max and not bool(state.alive[0])
+    assert energy[2] == pytest.approx(5 * cfg.sense_energy)  # HOLD: 0.05, within the budget
+    assert bool(state.alive[2]) and not bool(np.any(state.lost))
+    # The talker ran out first (talking costs more than following).
+    assert np.argmin(trace["alive"][:, 0]) <= np.argmin(np.append(trace["alive"][:, 1], 0))
+
+
+@pytest.mark.slow
+def test_announcements_carry_the_senders_estimate():
+    """A COMMUNICATE step delivers the talker's estimate (mean, log10 s.d.) to the
+    teammates; a silent agent's estimate is not heard."""
+    _, state = reset()
+    start = np.asarray(state.heard_estimate)
+    new, *_ = MACRO(jax.random.key(4), state, jnp.array([COMMUNICATE, FOLLOW, FOLLOW]))
+    heard = np.asarray(new.heard_estimate)
+    np.testing.assert_array_equal(heard[1:, 1:][~np.eye(2, dtype=bool)],
+                                  start[1:, 1:][~np.eye(2, dtype=bool)])
+    assert not np.allclose(heard[1:, 0], start[1:, 0])  # agents 1, 2 heard agent 0
+    np.testing.assert_array_equal(heard[0, 1:], start[0, 1:])  # agent 0 heard nobody
+    obs = ENV.observations(new)
+    own = np.asarray(obs[:, OBS_FEATURES.index("log_sd")])
+    np.testing.assert_allclose(np.diagonal(heard[..., 2]), own, rtol=1e-5)
+    # Agent 0's announcement is its estimate at its last talking step's start: a finite s.d.
+    # below the prior's.
+    assert np.all(heard[1:, 0, 2] < start[1, 0, 2])
+
+
+def test_threshold_rules_pick_the_first_condition_that_holds():
+    obs = np.zeros((4, ENV.obs_size), np.float32)
+    sd, team = OBS_FEATURES.index("log_sd"), OBS_FEATURES.index("team_log_sd")
+    alive = OBS_FEATURES.index("alive")
+    obs[:, alive] = 1.0
+    obs[:, sd] = [1.0, -0.3, -0.3, -1.5]   # 10 m, 0.5 m, 0.5 m, 0.03 m
+    obs[:, team] = [1.4, 1.4, -1.0, 1.4]   # teammates lost, lost, fine, lost
+    obs[3, alive] = 0.0                    # the last agent is down
+    rule = ThresholdRule([([("log_sd", "<", 0.0), ("team_log_sd", ">", 1.0)], COMMUNICATE),
+                          ("log_sd", "<", 0.0, HOLD)], default=FOLLOW)
+    np.testing.assert_array_equal(rule(jax.random.key(0), obs),
+                                  [FOLLOW, COMMUNICATE, HOLD, QUIET])
+    # "random" is a fresh uniform draw: talking at rate 0.3 (binomial s.e. 0.007 over 4000).
+    talk = ThresholdRule([("random", "<", 0.3, COMMUNICATE)])
+    obs[3, alive] = 1.0
+    draws = jax.vmap(lambda k: talk(k, obs))(jax.random.split(jax.random.key(1), 1000))
+    assert abs(float(np.mean(np.asarray(draws) == COMMUNICATE)) - 0.3) < 0.03
+    np.testing.assert_array_equal(ConstantRule(HOLD)(jax.random.key(0), obs), [HOLD] * 4)
+    uniform = jax.vmap(lambda k: RandomRule()(k, obs))(jax.random.split(jax.random.key(2), 500))
+    np.testing.assert_allclose(np.bincount(np.ravel(uniform), minlength=4) / uniform.size,
+                               0.25, atol=0.03)  # s.e. 0.0097 over 2000 draws
+    stacked = stack_rules([ThresholdRule([("log_sd", "<", t, HOLD)]) for t in (0.0, -1.0)])
+    got = jax.vmap(lambda r: r(jax.random.key(0), obs))(stacked)
+    np.testing.assert_array_equal(got, [[FOLLOW, HOLD, HOLD, HOLD],
+                                        [FOLLOW, FOLLOW, FOLLOW, HOLD]])
+
+
+def test_rule_bad_input():
+    with pytest.raises(ValueError, match="unknown feature"):
+        ThresholdRule([("wind", ">", 0.0, FOLLOW)])
+    with pytest.raises(ValueError, match="comparison"):
+        ThresholdRule([("log_sd", ">=", 0.0, FOLLOW)])
+    with pytest.raises(ValueError, match="decision"):
+        ThresholdRule([("log_sd", ">", 0.0, 7)])
+    with pytest.raises(ValueError, match="finite"):
+        ThresholdRule([("log_sd", ">", float("nan"), HOLD)])
+    with pytest.raises(ValueError, match="condition"):
+        ThresholdRule([("log_sd", ">")])
+    with pytest.raises(ValueError, match="decision"):
+        ConstantRule(4)
+    with pytest.raises(ValueError, match="probs"):
+        RandomRule((1.0, -1.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="one kind"):
+        stack_rules([ThresholdRule([]), ThresholdRule([("log_sd", "<", 0.0, HOLD)])])
+    with pytest.raises(ValueError, match="empty"):
+        stack_rules([])
 
 
 @pytest.mark.slow
@@ -192,6 +361,14 @@ def test_bad_input():
         HybridRewardConfig(schedule="linear")
     with pytest.raises(ValueError, match="gain"):
         HybridRewardConfig(gain="kl")
+    with pytest.raises(ValueError, match="error_term"):
+        HybridRewardConfig(error_term="squared")
+    with pytest.raises(ValueError, match="loss"):
+        HybridRewardConfig(loss=-5.0)
+    with pytest.raises(ValueError, match="detection_rate"):
+        HybridPlumeSearch(base, macro_steps=5, detection_rate=-0.1)
+    with pytest.raises(ValueError, match="energy_budget"):
+        HybridPlumeSearch(base, macro_steps=5, energy_budget=0.0)
     env = HybridPlumeSearch(base, macro_steps=5)
     _, state = env.reset(jax.random.key(0))
     with pytest.raises(ValueError, match="decisions"):
