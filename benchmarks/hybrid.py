@@ -6,7 +6,8 @@ and the learned decision layer against every fixed and tuned rule.
 - ``speed``: env-decisions/s and agent-decisions/s of batches of 1, 8 and 32 hybrid envs,
   the env alone (random decisions, ``VectorEnv`` steps in a scan) and inside MASAC training
   (its chunk: every env's step plus one update per iteration), on the ``paper`` task (the
-  setting of the earlier measurements) and on ``--task``.
+  setting of the earlier measurements) and on ``--task``; ``--baseline DIR`` measures
+  another checkout (``git worktree add DIR COMMIT``) right after, for the ratio.
 - ``headroom``: :func:`infomarl.experiments.hybrid.headroom` on ``--task`` (every rule family
   tuned on ``HYBRID_TRAIN`` training releases, then ``HYBRID_TEST`` held-out releases):
   paired comparisons against always-``FOLLOW`` and always-``COMMUNICATE``, the Pareto
@@ -25,7 +26,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import time
+import subprocess
+import sys
 from pathlib import Path
 
 import jax
@@ -41,56 +43,26 @@ SEEDS = int(os.environ.get("HYBRID_SEEDS", 3))
 DECISIONS = int(os.environ.get("HYBRID_DECISIONS", 100_000))
 
 
-def speed(task_name: str) -> dict:
-    """Decisions per second of batched hybrid envs, alone and inside training."""
-    from infomarl.envs.spec import vectorize
-    from infomarl.experiments.hybrid import get_task, hybrid_learner_config, make_hybrid_env
-    from infomarl.policies import vm3ac
+def speed(task_name: str, baseline: str | None = None) -> dict:
+    """Decisions per second of batched hybrid envs, alone and inside training
+    (:func:`benchmarks._hybrid_speed.measure`), on the ``paper`` task and ``task_name``;
+    with ``baseline`` (another checkout's root), the same on the ``paper`` task for 1 and 8
+    envs in a subprocess that imports that checkout, right after."""
+    from benchmarks._hybrid_speed import measure
 
-    out = {}
-    for name in dict.fromkeys(("paper", task_name)):
-        env = make_hybrid_env(get_task(name))
-        a, m = env.num_agents, env.num_macro_steps
-        rows = {}
-        for e in (1, 8, 32):
-            venv = vectorize(env, e)
-            st = jax.jit(venv.reset)(jax.random.key(0))[0]
-
-            @jax.jit
-            def run(key, st, venv=venv, e=e, a=a, m=m):
-                def body(st, k):
-                    acts = jax.random.randint(k, (e, a), 0, 4)
-                    return venv.step(k, st, acts).env_state, None
-                return jax.lax.scan(body, st, jax.random.split(key, m))[0]
-
-            jax.block_until_ready(run(jax.random.key(1), st))
-            times = []
-            for r in range(3):
-                t = time.perf_counter()
-                jax.block_until_ready(run(jax.random.key(2 + r), st))
-                times.append(time.perf_counter() - t)
-            alone = m * e / min(times)
-            cfg = hybrid_learner_config("masac", env, m * e * 8,
-                                        {"num_envs": e, "updates_per_step": 1,
-                                         "learning_starts": m * e, "batch_size": 64})
-            trainer = vm3ac.make_trainer(cfg, env)
-            init, chunk = jax.jit(trainer.init), jax.jit(trainer.chunk)
-            state = init(jax.random.key(0))
-            for _ in range(2):  # past the warm-up: updates run
-                state, _ = chunk(state)
-            jax.block_until_ready(state)
-            times = []
-            for _ in range(3):
-                t = time.perf_counter()
-                state, _ = chunk(state)
-                jax.block_until_ready(state)
-                times.append(time.perf_counter() - t)
-            training = cfg.steps_per_chunk * e / min(times)
-            rows[e] = {"env_decisions_per_s": alone, "agent_decisions_per_s": alone * a,
-                       "training_env_decisions_per_s": training,
-                       "training_agent_decisions_per_s": training * a}
-            print(f"speed {name} E={e}: {rows[e]}", flush=True)
-        out[name] = rows
+    out = {name: measure(name) for name in dict.fromkeys(("paper", task_name))}
+    if baseline:
+        script = Path(__file__).parent / "_hybrid_speed.py"
+        run = subprocess.run([sys.executable, str(script), "--task", "paper", "--envs", "1,8"],
+                             env={**os.environ, "PYTHONPATH": str(Path(baseline).resolve())},
+                             capture_output=True, text=True, check=True)
+        base = json.loads(run.stdout.strip().splitlines()[-1])
+        out["baseline"] = {"checkout": baseline, "paper": base["rows"]}
+        for e, row in base["rows"].items():
+            now = out["paper"][int(e)]
+            out["baseline"][f"speedup_E{e}"] = {
+                k: now[k] / row[k] for k in ("env_decisions_per_s",
+                                             "training_env_decisions_per_s")}
     return out
 
 
@@ -142,6 +114,9 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.hybrid")
     parser.add_argument("--parts", default="speed,headroom")
     parser.add_argument("--task", default="battery")
+    parser.add_argument("--baseline", default=None, metavar="DIR",
+                        help="speed part: also measure the checkout at DIR (e.g. a git "
+                             "worktree of an older commit) right after, for the ratio")
     parser.add_argument("--algos", default="vm3ac,masac",
                         help="the learners of the train part (comma-separated)")
     args = parser.parse_args(argv if argv is not None else [])
@@ -159,7 +134,7 @@ def main(argv=None) -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     figures = {"task": args.task}
     if "speed" in parts:
-        figures["speed"] = speed(args.task)
+        figures["speed"] = speed(args.task, args.baseline)
         (OUT / "speed.json").write_text(json.dumps(figures["speed"], indent=1))
     head_file = OUT / f"headroom_{args.task}.json"
     if "headroom" in parts:

@@ -485,6 +485,7 @@ def test_vmapped_teams_keep_their_branches(x64):
     assert conds == str(jax.make_jaxpr(team_step)(*flat)).count("cond[") > 1
 
 
+@pytest.mark.slow
 def test_vmapped_teams_broadcast_shared_inputs_and_scenarios(x64):
     """Inputs that are not mapped (one batch of data for every team) are shared by all
     teams; a scenario that is mapped (each team its own sensor) falls back to ordinary

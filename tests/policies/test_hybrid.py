@@ -78,6 +78,7 @@ def test_quiet_moves_senses_and_sends_nothing():
     np.testing.assert_array_equal(b1.filters.log.count[1:], [10, 10])
 
 
+@pytest.mark.slow
 def test_without_communicate_no_filter_receives_a_teammates_measurement():
     _, state = reset()
     for decisions in ([FOLLOW] * 3, [HOLD, FOLLOW, HOLD]):
