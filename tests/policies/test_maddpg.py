@@ -93,8 +93,8 @@ def test_smax_smoke_masks_and_win_rates():
                         batch_size=16, buffer_size=400, learning_starts=40, hidden=(16, 16))
     state, metrics = jax.jit(vm3ac.make_train(cfg, env))(jax.random.key(0))
     exp = state.buffer.experience  # trajectory buffer [E, T, ...]
-    acts, masks = np.asarray(exp["action"]).reshape(-1, 3), np.asarray(exp["mask"]).reshape(
-        -1, 3, 9)
+    masks = np.asarray(exp["mask"])  # [E, T, agents, actions]: SMAX 3m has 5 + 3 actions
+    acts, masks = np.asarray(exp["action"]).reshape(-1, 3), masks.reshape(-1, 3, masks.shape[-1])
     assert not masks.all() and np.take_along_axis(masks, acts[..., None], -1).all()
     assert bool(jnp.all(jnp.isfinite(metrics["critic_loss"])))
     assert "win_rate" in metrics and bool(jnp.all(jnp.isnan(metrics["mi_bound"])))
