@@ -105,8 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--tune-episodes", type=int, default=None,
                     help="hybrid only: training releases the rules are tuned on (default 64)")
     ev.add_argument("--tuned", default=None, metavar="FILE",
-                    help="hybrid only: tuned rule parameters (the headroom benchmark's "
-                         "tuned.json) instead of tuning")
+                    help="hybrid only: tuned rule parameters instead of tuning (the headroom "
+                         "benchmark's headroom_TASK.json, or a JSON of its 'tuned' entry)")
     ev.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     ev.add_argument("--out", default="results", help="output folder (default results/)")
 
