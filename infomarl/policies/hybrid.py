@@ -197,6 +197,17 @@ class HybridRewardConfig:
         return (self.error * jnp.asarray(final_error) + self.energy * jnp.asarray(energy)
                 + self.exposure * jnp.asarray(exposure) + self.loss * jnp.asarray(lost))
 
+    def costs(self, before, after):
+        """Energy and exposure (``[A]``, their units) each agent spent between two
+        ``PlumeSearch`` states of one episode: motion (m), measurements and messages at this
+        config's prices."""
+        moved = after.distance - before.distance
+        sensed = (after.sensed - before.sensed).astype(moved.dtype)
+        messages = (after.messages - before.messages).astype(moved.dtype)
+        energy = (self.move_energy * moved + self.sense_energy * sensed
+                  + self.transmit_energy * messages)
+        return energy, self.move_exposure * moved + self.transmit_exposure * messages
+
 
 class HybridState(NamedTuple):
     """State of a hybrid episode (a pytree).
@@ -452,12 +463,7 @@ class HybridPlumeSearch(MultiAgentEnv):
             heard_estimate = jnp.where(eye[..., None], own[:, None], heard_estimate)
             infos["heard_estimate"] = heard_estimate
         cfg = self.reward
-        moved = new.distance - base.distance
-        messages = (new.messages - base.messages).astype(moved.dtype)
-        sensed = (new.sensed - base.sensed).astype(moved.dtype)
-        energy = (cfg.move_energy * moved + cfg.sense_energy * sensed
-                  + cfg.transmit_energy * messages)
-        exposure = cfg.move_exposure * moved + cfg.transmit_exposure * messages
+        energy, exposure = cfg.costs(base, new)
         revealed = jnp.zeros(a, bool)
         if self.detection_rate > 0:
             revealed = alive & (jax.random.uniform(key_detect, (a,)) < -jnp.expm1(
@@ -503,12 +509,7 @@ class HybridPlumeSearch(MultiAgentEnv):
         if cfg.gain == "entropy":
             h_prior, h_floor = self._entropy_bounds()
             gain = (h - self._entropy(base)) * (h_prior - h_floor)
-        distance = base.distance - before.distance
-        sensed = (base.sensed - before.sensed).astype(gain.dtype)
-        messages = (base.messages - before.messages).astype(gain.dtype)
-        energy = (cfg.move_energy * distance + cfg.sense_energy * sensed
-                  + cfg.transmit_energy * messages)
-        exposure = cfg.move_exposure * distance + cfg.transmit_exposure * messages
+        energy, exposure = cfg.costs(before, base)
         lost_now = (lost & ~state.lost).astype(gain.dtype)
         error = errors[-1]
         last = state.macro_step + 1 >= self.num_macro_steps
