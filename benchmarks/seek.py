@@ -28,7 +28,7 @@ import jax.numpy as jnp
 from benchmarks._common import emit
 from infomarl.envs.source_seeking import SourceSeeking
 from infomarl.experiments.seek import _init, make_advance, run_episodes, summarize
-from infomarl.inference.grid import HitModel
+from infomarl.plumes.otto import HitModel
 from infomarl.policies.seeking import make_seeking_policy
 from infomarl.tree import take
 

@@ -11,7 +11,8 @@ import numpy as np
 
 from infomarl._validation import check_positive_int
 from infomarl.envs.base import Box, Discrete, MultiAgentEnv, stack_actions
-from infomarl.inference.grid import GridBelief, HitModel
+from infomarl.inference.grid import GridBelief
+from infomarl.plumes.otto import HitModel
 from infomarl.types import Array, PRNGKey
 
 __all__ = ["SourceSeeking", "SeekingState", "SeekingView", "grid_moves", "COMMUNICATION"]

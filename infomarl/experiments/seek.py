@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from infomarl._validation import check_positive_int
 from infomarl.envs.source_seeking import SeekingState, SourceSeeking
-from infomarl.inference.grid import HitModel
+from infomarl.plumes.otto import HitModel
 from infomarl.policies.seeking import (
     SEEKING_POLICIES,
     SeekingHeuristic,

@@ -1,5 +1,7 @@
 """Beliefs over sources: particle filters, NUTS, information utilities, diagnostics."""
 
+import warnings
+
 from infomarl.inference import (
     decentralized,
     diagnostics,
@@ -8,8 +10,8 @@ from infomarl.inference import (
     particle_filter,
     resampling,
 )
-from infomarl.inference.belief import MeasurementLog, ParticleBelief
-from infomarl.inference.grid import GridBelief, HitModel
+from infomarl.inference.belief import AbstractBelief, MeasurementLog, ParticleBelief
+from infomarl.inference.grid import GridBelief
 from infomarl.inference.information import (
     EIGResult,
     action_mutual_information,
@@ -23,11 +25,12 @@ from infomarl.inference.information import (
     nmc_eig,
 )
 from infomarl.inference.particle_filter import FilterState, UpdateInfo
+from infomarl.plumes import otto as _otto
 
 __all__ = [
+    "AbstractBelief",
     "ParticleBelief",
     "GridBelief",
-    "HitModel",
     "MeasurementLog",
     "FilterState",
     "UpdateInfo",
@@ -48,3 +51,12 @@ __all__ = [
     "diagnostics",
     "resampling",
 ]
+
+
+def __getattr__(name: str):
+    if name == "HitModel":  # a forward model: it lives in ``infomarl.plumes`` now
+        warnings.warn("`infomarl.inference.HitModel` moved to `infomarl.plumes.HitModel`; import "
+                      "it from there (the old path goes in the next release)",
+                      DeprecationWarning, stacklevel=2)
+        return _otto.HitModel
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

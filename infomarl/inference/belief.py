@@ -1,7 +1,14 @@
-"""Weighted particle beliefs over source parameters, and the fixed-capacity measurement log."""
+"""Beliefs over a source: the abstract belief, weighted particles, and the measurement log.
+
+:class:`AbstractBelief` is what the information utilities (:mod:`infomarl.inference.information`)
+ask of a belief; :class:`ParticleBelief` (here) and :class:`~infomarl.inference.GridBelief`
+(:mod:`infomarl.inference.grid`) implement it. Neither imports the information module: it
+dispatches on them.
+"""
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Mapping
 from typing import NamedTuple
 
@@ -23,10 +30,70 @@ from infomarl.plumes.source import PARAM_NAMES, Scenario, SourceParams
 from infomarl.tree import take
 from infomarl.types import Array, ArrayLike, PRNGKey
 
-__all__ = ["ParticleBelief", "MeasurementLog"]
+__all__ = ["AbstractBelief", "EIGResult", "MeasurementLog", "POISSON_TAIL_EPS", "ParticleBelief"]
+
+#: Default truncation of an unbounded outcome sum (Poisson counts): counts are summed up to the
+#: smallest ``C`` with ``P(Y > C | largest mean) <= POISSON_TAIL_EPS``.
+POISSON_TAIL_EPS = 1e-6
 
 
-class ParticleBelief(eqx.Module):
+class EIGResult(NamedTuple):
+    """An expected-information-gain estimate.
+
+    Attributes:
+        eig: the EIG (nats); shape ``[K]`` for ``K`` single candidates, ``[]`` for one joint
+            set, ``[B]`` for ``B`` joint sets.
+        stderr: its Monte Carlo standard error (nats), same shape; ``0`` for exact sums.
+        tail_mass: for exact sums over truncated outcomes (Poisson), the probability under the
+            belief of the outcomes left out; ``0`` otherwise. The truncated sum
+            under-estimates the EIG by at most ``tail_mass * max_i log(1 / w_i)``.
+    """
+
+    eig: Array
+    stderr: Array
+    tail_mass: Array
+
+
+class AbstractBelief(eqx.Module):
+    """A belief over a source: what the information utilities need of it.
+
+    The moments and the entropy summarise it; :meth:`to_particles` gives it as weighted atoms
+    over :class:`~infomarl.plumes.SourceParams`, on which the EIG estimators of
+    :func:`~infomarl.inference.information.expected_information_gain` run; and
+    :meth:`exact_information_gain` lets a belief that can sum the EIG exactly itself (a grid)
+    answer first. Subclasses implement all five.
+    """
+
+    @abc.abstractmethod
+    def mean(self) -> Array:
+        """Posterior mean ``[D]`` (``(x, y, log_rate)`` for a source, or cell coordinates)."""
+
+    @abc.abstractmethod
+    def cov(self) -> Array:
+        """Posterior covariance ``[D, D]``."""
+
+    @abc.abstractmethod
+    def entropy(self) -> Array:
+        """Shannon entropy (nats, scalar) of the belief's atoms, the discrete distribution it
+        holds: exact for a grid posterior; for particles ``-sum_i w_i log w_i`` (``log N`` for
+        equal weights), not an estimate of a density's differential entropy (that is
+        :func:`infomarl.inference.information.entropy`)."""
+
+    @abc.abstractmethod
+    def to_particles(self) -> ParticleBelief:
+        """The belief as a :class:`ParticleBelief`, one particle per atom."""
+
+    @abc.abstractmethod
+    def exact_information_gain(self, model, candidates: ArrayLike, *, joint: bool = False,
+                               max_count: int | None = None,
+                               tail_eps: float = POISSON_TAIL_EPS) -> EIGResult | None:
+        """The exact EIG (nats) of measurements at ``candidates`` under ``model``, where this
+        belief sums it itself; ``None`` to leave it to the estimators on
+        :meth:`to_particles`. Arguments and shapes as
+        :func:`~infomarl.inference.information.expected_information_gain`."""
+
+
+class ParticleBelief(AbstractBelief):
     """A weighted particle approximation of a posterior over a source.
 
     Attributes:
@@ -128,6 +195,27 @@ class ParticleBelief(eqx.Module):
     def std(self) -> Array:
         """Posterior standard deviations ``[3]`` of ``(x, y, log_rate)``."""
         return jnp.sqrt(jnp.diagonal(self.cov()))
+
+    def entropy(self) -> Array:
+        """``-sum_i w_i log w_i`` (nats): the entropy of the weights, ``log N`` for equal
+        weights and 0 for one particle of weight 1. A property of the particle set, not of
+        the density it approximates: :func:`infomarl.inference.information.entropy`
+        estimates that."""
+        lw = self.normalized_log_weights()
+        alive = lw > -jnp.inf
+        safe = jnp.where(alive, lw, 0.0)  # no 0 * inf in the unused branch (finite gradients)
+        return -jnp.sum(jnp.where(alive, jnp.exp(safe) * safe, 0.0), axis=-1)
+
+    def to_particles(self) -> ParticleBelief:
+        """The belief itself."""
+        return self
+
+    def exact_information_gain(self, model, candidates: ArrayLike, *, joint: bool = False,
+                               max_count: int | None = None,
+                               tail_eps: float = POISSON_TAIL_EPS) -> None:
+        """``None``: the EIG estimators (exact sums over discrete outcomes, Monte Carlo over
+        continuous ones) work on the particles directly."""
+        return None
 
     def resample(self, key: PRNGKey, method: str = "systematic",
                  num_samples: int | None = None) -> ParticleBelief:

@@ -1,8 +1,16 @@
-"""Exact Bayesian beliefs over the cells of a regular grid, and the grid hit model of OTTO."""
+"""The exact Bayesian posterior over the cells of a regular grid (``GridBelief``).
+
+A grid belief holds ``log p(atom)`` for every cell (times an optional log-rate axis) and
+updates it by Bayes' rule exactly. It measures through a :class:`~infomarl.plumes.HitModel`
+(OTTO's hit model, cells as positions) or a :class:`~infomarl.plumes.Scenario` (positions in
+m), and implements :class:`~infomarl.inference.belief.AbstractBelief`, so
+:func:`infomarl.inference.information.expected_information_gain` takes it like particles.
+"""
 
 from __future__ import annotations
 
 import math
+import warnings
 from functools import partial
 
 import equinox as eqx
@@ -12,362 +20,48 @@ import numpy as np
 from jax.scipy.special import logsumexp, xlogy
 
 from infomarl._validation import check_positive_int, is_concrete
-from infomarl.inference.belief import ParticleBelief
-from infomarl.plumes.isotropic import _K0_LARGE, _K0_SMALL
-from infomarl.plumes.sensors import PoissonSensor, ThresholdSensor
+from infomarl.inference.belief import POISSON_TAIL_EPS, AbstractBelief, EIGResult, ParticleBelief
+from infomarl.plumes import otto as _otto
 from infomarl.plumes.source import Scenario, SourceParams
 from infomarl.types import Array, ArrayLike, PRNGKey
 
-__all__ = ["GridBelief", "HitModel", "otto_mean_hits", "POISSON_TAIL_EPS"]
+__all__ = ["GridBelief", "POISSON_TAIL_EPS"]
 
-#: Poisson truncation of the exact EIG sum for a ``Scenario`` (as for particle beliefs).
-POISSON_TAIL_EPS = 1e-6
-# OTTO's detector: agent step size over agent radius (``dx / a``).
-_DX_OVER_A = 2.0
-# Probability that the source lies outside the automatic grid, after any initial hit.
-_P_SOURCE_OUT = 1e-3
+# Public names that moved to ``infomarl.plumes`` (old path kept for one release).
+_MOVED = {"HitModel": "infomarl.plumes.HitModel",
+          "otto_mean_hits": "infomarl.plumes.otto_mean_hits"}
+
+
+def __getattr__(name: str):
+    if name in _MOVED:
+        warnings.warn(f"`infomarl.inference.grid.{name}` moved to `{_MOVED[name]}`; import it "
+                      "from there (the old path goes in the next release)",
+                      DeprecationWarning, stacklevel=2)
+        return getattr(_otto, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _float():
     return jnp.result_type(float)
 
 
-# =============================================================================================
-# OTTO's hit model (host side, float64)
-# =============================================================================================
-def _k0_np(x: np.ndarray) -> np.ndarray:
-    """``K0(x)`` in float64 NumPy (Abramowitz & Stegun 9.8.5 / 9.8.6, ~2e-7 relative)."""
-    x = np.asarray(x, np.float64)
-    small = x <= 2.0
-    xs = np.where(small, x, 1.0)
-    xl = np.where(small, 2.0, x)
-    t = (0.5 * xs) ** 2
-    poly_s = np.polyval(_K0_SMALL[::-1], t)
-    k_small = -np.log(0.5 * xs) * np.i0(xs) + poly_s
-    poly_l = np.polyval(_K0_LARGE[::-1], 2.0 / xl)
-    with np.errstate(under="ignore"):
-        k_large = np.exp(-xl) / np.sqrt(xl) * poly_l
-    return np.where(small, k_small, k_large)
-
-
-def _check_otto_params(dims, lambda_over_dx, r_dt) -> tuple[int, float, float]:
-    if isinstance(dims, bool) or not isinstance(dims, int | np.integer) or not 1 <= dims <= 3:
-        raise ValueError(f"`dims` must be 1, 2 or 3, got {dims!r}")
-    try:
-        lam, rate = float(lambda_over_dx), float(r_dt)
-    except (TypeError, ValueError) as err:
-        raise TypeError("`lambda_over_dx` and `r_dt` must be numbers") from err
-    if not (math.isfinite(lam) and lam >= 1.0):
-        raise ValueError(f"`lambda_over_dx` must be finite and >= 1 (the plume's length scale "
-                         f"in cells), got {lambda_over_dx!r}")
-    if not (math.isfinite(rate) and rate > 0.0):
-        raise ValueError(f"`r_dt` must be finite and > 0, got {r_dt!r}")
-    return int(dims), lam, rate
-
-
-def otto_mean_hits(dims: int, lambda_over_dx: float, r_dt: float, r: ArrayLike) -> np.ndarray:
-    """Mean number of hits per step at cell distance ``r`` from the source (OTTO's model).
-
-    ``mu(r) = mu0 * K0(r / lambda) / K0(1)`` in 2-D with ``mu0 = R_dt K0(1) / ln(2 lambda)``;
-    ``mu0 * exp(1 - r / lambda)`` in 1-D with ``mu0 = R_dt e^-1 / (1 - 1 / (2 lambda))``;
-    ``mu0 * (lambda / r) * exp(1 - r / lambda)`` in 3-D with ``mu0 = R_dt e^-1 / (2 lambda)``
-    (``lambda = lambda_over_dx`` in cells; the detector radius is half a cell). ``r = 0`` is
-    read as ``r = 1``.
-
-    Args:
-        dims: 1, 2 or 3.
-        lambda_over_dx: plume length scale in cells (>= 1).
-        r_dt: source emission rate times the time step (> 0).
-        r: distances (cells, >= 0), any shape.
-
-    Returns:
-        ``mu(r)`` (hits per step), float64 NumPy, the shape of ``r``.
-
-    Example:
-        >>> round(float(otto_mean_hits(2, 1.0, 2.0, 1.0)), 4)
-        1.2148
-    """
-    dims, lam, rate = _check_otto_params(dims, lambda_over_dx, r_dt)
-    r = np.asarray(r, np.float64)
-    r = np.where(r == 0, 1.0, r)
-    a_over_lam = 1.0 / (lam * _DX_OVER_A)
-    with np.errstate(under="ignore"):
-        if dims == 1:
-            return rate * math.exp(-1.0) / (1.0 - a_over_lam) * np.exp(1.0 - r / lam)
-        if dims == 2:
-            return rate / math.log(lam * _DX_OVER_A) * _k0_np(r / lam)
-        return rate * a_over_lam * math.exp(-1.0) * (lam / r) * np.exp(1.0 - r / lam)
-
-
-def _lumped_poisson(mu: np.ndarray, num_hits: int) -> np.ndarray:
-    """``P(h | mu)`` for ``h = 0 .. H-1``, the last value meaning ``>= H-1``: ``[H, *mu]``."""
-    mu = np.asarray(mu, np.float64)
-    with np.errstate(divide="ignore", under="ignore"):
-        log_mu = np.log(mu)
-        pmf = [np.exp(h * log_mu - mu - math.lgamma(h + 1.0)) if h else np.exp(-mu)
-               for h in range(num_hits - 1)]
-    last = np.maximum(0.0, 1.0 - np.sum(pmf, axis=0))
-    return np.stack(pmf + [last])
-
-
-def _poisson_max_count(rate: float, tail_eps: float) -> int:
-    """Smallest ``C`` with ``P(Y > C) <= tail_eps`` for ``Y ~ Poisson(rate)`` (float64)."""
-    if not rate > 0:
-        return 0
-    hi = int(math.ceil(rate + 12.0 * math.sqrt(rate) + 40.0))
-    upper = 1.0 - np.cumsum(_lumped_poisson(rate, hi + 2)[:-1])  # P(Y > c), c = 0 .. hi
-    return int(np.argmax(upper <= tail_eps))
-
-
-def _ball_volume(r: np.ndarray, dims: int) -> np.ndarray:
-    return math.pi ** (dims / 2) * r**dims / math.gamma(dims / 2 + 1)
-
-
-def _distances(size: int, dims: int, centre: int) -> np.ndarray:
-    ax = np.arange(size) - centre
-    grids = np.meshgrid(*([ax] * dims), indexing="ij")
-    return np.sqrt(sum(g.astype(np.float64) ** 2 for g in grids))
-
-
-class HitModel(eqx.Module):
-    """A translation-invariant discrete hit model on a cubic grid of ``N^d`` cells.
-
-    An agent in cell ``c`` with the source in cell ``s != c`` receives ``h in {0, ..., H-1}``
-    hits with probability ``P(h | s - c)``, tabulated over every offset (``(2N - 1)^d``
-    entries); with the agent on the source (``s = c``) there is no hit, the source is found.
-    Build it with :meth:`otto` (the POMDP of OTTO, Loisy & Eloy 2022) or :meth:`from_scenario`
-    (an :class:`~infomarl.plumes.IsotropicPlume` with a :class:`~infomarl.plumes.PoissonSensor`
-    on a grid of cells ``spacing`` metres wide).
-
-    Attributes:
-        log_table: ``[H, (2N+1)^d]`` ``log P(h | offset)``; offset ``o = s - c`` sits at index
-            ``o + N`` (offsets beyond ``+-(N-1)``, a one-cell pad, are never used by an agent
-            on the grid); ``-inf`` at offset 0 (the agent's own cell).
-        prob_table: ``exp(log_table)``.
-        cond_entropy: ``[(2N+1)^d]`` entropy (nats) of the outcome given the offset (0 at
-            offset 0, where the outcome "found" is certain).
-        initial_hit_probs: ``[H]`` distribution of the initial hit (0 for ``h = 0``).
-        grid_size: ``N`` (odd, static).
-        num_hits: ``H`` (static).
-        dims: ``d`` (static).
-    """
-
-    log_table: Array
-    prob_table: Array
-    cond_entropy: Array
-    initial_hit_probs: Array
-    grid_size: int = eqx.field(static=True)
-    num_hits: int = eqx.field(static=True)
-    dims: int = eqx.field(static=True)
-
-    @classmethod
-    def otto(cls, dims: int = 2, lambda_over_dx: float = 3.0, r_dt: float = 2.0, *,
-             grid_size: int | None = None, num_hits: int | None = None) -> HitModel:
-        """OTTO's source-tracking POMDP (``otto/classes/sourcetracking.py``, Euclidean norm).
-
-        Hits are Poisson with mean :func:`otto_mean_hits`, lumped at ``H - 1``; by default
-        ``H = ceil(mu(1) + sqrt(mu(1))) + 1`` and ``N`` is the smallest odd size such that,
-        after any initial hit ``h >= 1``, the source lies outside a ball of diameter ``N`` with
-        probability < 1e-3. The initial hit ``h0 >= 1`` has probability proportional to
-        ``sum_r P(h0 | mu(r)) * (volume of the shell of radius r)``, ``r = 1 .. 1000 lambda``.
-
-        Args:
-            dims: 1, 2 or 3.
-            lambda_over_dx: plume length scale in cells (>= 1).
-            r_dt: source emission rate times the time step (> 0).
-            grid_size: ``N`` (odd, >= 3); ``None`` for the automatic size.
-            num_hits: ``H`` (>= 2); ``None`` for the automatic value.
-
-        Raises:
-            ValueError: parameters out of range, an even or too small grid, or ``H`` so large
-                that the top hit values have zero probability.
-
-        Example:
-            >>> m = HitModel.otto(2, lambda_over_dx=1.0, r_dt=2.0)
-            >>> m.grid_size, m.num_hits
-            (19, 4)
-        """
-        dims, lam, rate = _check_otto_params(dims, lambda_over_dx, r_dt)
-        mu1 = float(otto_mean_hits(dims, lam, rate, 1.0))
-        if num_hits is None:
-            num_hits = int(math.ceil(mu1 + math.sqrt(mu1))) + 1
-        else:
-            num_hits = check_positive_int("num_hits", num_hits)
-            if num_hits < 2:
-                raise ValueError(f"`num_hits` must be >= 2, got {num_hits}")
-            if np.all(_lumped_poisson(mu1, num_hits)[-1] < 1e-10):
-                raise ValueError(f"`num_hits` = {num_hits} is too large: hit values near "
-                                 f"{num_hits - 1} have zero probability (mu(1) = {mu1:.3g})")
-        r = np.arange(1, int(1000 * lam), dtype=np.float64)
-        shell = _ball_volume(r + 0.5, dims) - _ball_volume(r - 0.5, dims)
-        p_hit_r = _lumped_poisson(otto_mean_hits(dims, lam, rate, r), num_hits)  # [H, R]
-        weighted = p_hit_r[1:] * shell  # h >= 1
-        init = np.concatenate([[0.0], weighted.sum(-1)])
-        init = init / init.sum()
-        auto = 0
-        for row in weighted:
-            ball = np.cumsum(row) / np.sum(row)
-            auto = max(auto, 2 * (int(np.argmax(1.0 - ball < _P_SOURCE_OUT)) + 1) + 1)
-        if grid_size is None:
-            grid_size = auto
-        else:
-            grid_size = check_positive_int("grid_size", grid_size)
-            if grid_size < 3 or grid_size % 2 == 0:
-                raise ValueError(f"`grid_size` must be odd and >= 3 (the agent starts in the "
-                                 f"centre cell), got {grid_size}")
-        n = grid_size
-        mu = otto_mean_hits(dims, lam, rate, _distances(2 * n + 1, dims, n))
-        table = _lumped_poisson(mu, num_hits)
-        return cls._from_table(table, init, n, dims)
-
-    @classmethod
-    def from_scenario(cls, scenario: Scenario, grid_size: int, spacing: float, *,
-                      num_hits: int | None = None, log_rate: float | None = None) -> HitModel:
-        """The hit model of a ``Scenario`` (``PoissonSensor``) on cells ``spacing`` m wide.
-
-        The plume must be translation invariant (``IsotropicPlume`` is, wind included): the
-        expected count of an agent at offset ``-o`` from the source is
-        ``sensor.rate(plume.mean(source at 0, -o * spacing))`` with the source's ``log_rate``
-        (default: the prior mean). Counts are lumped at ``H - 1`` (default: the smallest
-        ``H`` with ``P(y >= H - 1) < 1e-3`` at one cell from the source, at least 2). The
-        initial hit is drawn as in :meth:`otto` from the shells of the grid itself.
-
-        Args:
-            scenario: a ``Scenario`` with a ``PoissonSensor``.
-            grid_size: ``N`` (odd, >= 3).
-            spacing: cell size (m, > 0).
-            num_hits: ``H`` (>= 2) or ``None``.
-            log_rate: the source's log emission rate, or ``None`` for the prior mean.
-        """
-        if not isinstance(scenario, Scenario):
-            raise TypeError(f"`scenario` must be a Scenario, got {type(scenario).__name__}")
-        if not isinstance(scenario.sensor, PoissonSensor):
-            raise TypeError("`scenario.sensor` must be a PoissonSensor for a hit model, got "
-                            f"{type(scenario.sensor).__name__}")
-        n = check_positive_int("grid_size", grid_size)
-        if n < 3 or n % 2 == 0:
-            raise ValueError(f"`grid_size` must be odd and >= 3, got {grid_size}")
-        if not (np.isfinite(spacing) and spacing > 0):
-            raise ValueError(f"`spacing` must be finite and > 0, got {spacing!r}")
-        lr = float(scenario.prior.log_rate_mean) if log_rate is None else float(log_rate)
-        ax = (np.arange(2 * n + 1) - n) * float(spacing)
-        offsets = np.stack(np.meshgrid(ax, ax, indexing="ij"), -1)  # [2N+1, 2N+1, 2]
-        src = SourceParams(jnp.zeros(()), jnp.zeros(()), jnp.asarray(lr))
-        rate = np.asarray(scenario.sensor.rate(scenario.plume.mean(src, jnp.asarray(-offsets))),
-                          np.float64)
-        if num_hits is None:
-            mu1 = float(max(rate[n - 1, n], rate[n + 1, n], rate[n, n - 1], rate[n, n + 1]))
-            num_hits = 2
-            while _lumped_poisson(mu1, num_hits + 1)[-1] >= 1e-3 and num_hits < 64:
-                num_hits += 1
-        else:
-            num_hits = check_positive_int("num_hits", num_hits)
-            if num_hits < 2:
-                raise ValueError(f"`num_hits` must be >= 2, got {num_hits}")
-        table = _lumped_poisson(rate, num_hits)
-        inner = table[:, 1:-1, 1:-1].reshape(num_hits, -1)
-        init = inner[:, np.arange(inner.shape[1]) != inner.shape[1] // 2].sum(-1)
-        init[0] = 0.0
-        if init.sum() <= 0:
-            raise ValueError("the scenario gives no hit anywhere on the grid; enlarge "
-                             "`spacing` or `grid_size`")
-        return cls._from_table(table, init / init.sum(), n, 2)
-
-    @classmethod
-    def _from_table(cls, table: np.ndarray, init: np.ndarray, n: int, dims: int) -> HitModel:
-        centre = (n,) * dims
-        with np.errstate(divide="ignore"):
-            log_table = np.log(table)
-        log_table[(slice(None),) + centre] = -np.inf
-        table = np.exp(log_table)
-        cond = -np.sum(np.where(table > 0, table * np.log(np.where(table > 0, table, 1.0)),
-                                0.0), 0)
-        cond[centre] = 0.0
-        dt = _float()
-        return cls(jnp.asarray(log_table, dt), jnp.asarray(table, dt), jnp.asarray(cond, dt),
-                   jnp.asarray(init, dt),
-                   int(n), int(table.shape[0]), int(dims))
-
-    # -- per-cell views -----------------------------------------------------------------------
-    @property
-    def shape(self) -> tuple[int, ...]:
-        """The grid ``(N,) * d``."""
-        return (self.grid_size,) * self.dims
-
-    @property
-    def centre(self) -> tuple[int, ...]:
-        """The centre cell ``(N // 2,) * d``."""
-        return (self.grid_size // 2,) * self.dims
-
-    def _slice(self, table: Array, cell: Array, pad: int = 0) -> Array:
-        n = self.grid_size
-        start = [n - cell[i] - pad for i in range(self.dims)]
-        lead = table.shape[:table.ndim - self.dims]
-        return jax.lax.dynamic_slice(table, [0] * len(lead) + start,
-                                     lead + (n + 2 * pad,) * self.dims)
-
-    def windows(self, cell: ArrayLike) -> tuple[Array, Array, Array]:
-        """The tables around ``cell`` padded by one cell: ``(log P, P, cond_entropy)``,
-        ``[H, N+2, ...]`` / ``[N+2, ...]``. The view of a neighbour ``cell + delta``
-        (``delta`` a move) is the static slice starting at ``1 - delta`` of size ``N``."""
-        cell = jnp.asarray(cell, jnp.int32)
-        return (self._slice(self.log_table, cell, 1), self._slice(self.prob_table, cell, 1),
-                self._slice(self.cond_entropy, cell, 1))
-
-    def hit_likelihood(self, cell: ArrayLike) -> Array:
-        """``P(h | source in s, agent in cell)``: ``[H, N, ..., N]`` (0 at ``cell``)."""
-        return self._slice(self.prob_table, jnp.asarray(cell, jnp.int32))
-
-    def hit_log_likelihood(self, cell: ArrayLike) -> Array:
-        """``log P(h | source in s, agent in cell)``: ``[H, N, ..., N]`` (``-inf`` at ``cell``).
-
-        Args:
-            cell: the agent's cell, int ``[d]``.
-        """
-        return self._slice(self.log_table, jnp.asarray(cell, jnp.int32))
-
-    def hit_log_likelihood_of(self, cell: ArrayLike, hit: ArrayLike) -> Array:
-        """``log P(hit | source in s, agent in cell)`` for one hit: ``[N, ..., N]``."""
-        cell = jnp.asarray(cell, jnp.int32)
-        n = self.grid_size
-        start = [jnp.asarray(hit, jnp.int32)] + [n - cell[i] for i in range(self.dims)]
-        return jax.lax.dynamic_slice(self.log_table, start, (1,) + self.shape)[0]
-
-    def conditional_entropy(self, cell: ArrayLike) -> Array:
-        """Entropy (nats) of the outcome at ``cell`` given each source cell: ``[N, ..., N]``."""
-        return self._slice(self.cond_entropy, jnp.asarray(cell, jnp.int32))
-
-    def sample_hit(self, key: PRNGKey, source: ArrayLike, cell: ArrayLike) -> Array:
-        """A hit ``h ~ P(h | source - cell)`` (int32; meaningless when ``cell == source``)."""
-        source, cell = jnp.asarray(source, jnp.int32), jnp.asarray(cell, jnp.int32)
-        idx = tuple(source - cell + self.grid_size)
-        logits = self.log_table[(slice(None),) + idx]
-        logits = jnp.where(jnp.all(source == cell), 0.0, logits)
-        return jax.random.categorical(key, logits).astype(jnp.int32)
-
-    def initial_log_belief(self) -> Array:
-        """``[H, N, ..., N]``: the belief after each initial hit in the centre cell (log)."""
-        lt = self.hit_log_likelihood(jnp.asarray(self.centre))
-        return lt - logsumexp(lt, axis=tuple(range(1, self.dims + 1)), keepdims=True)
-
-
-# =============================================================================================
-# The grid belief
-# =============================================================================================
 def _normalize(log_p: Array) -> Array:
     norm = logsumexp(log_p)
     return log_p - jnp.where(jnp.isfinite(norm), norm, 0.0)
 
 
-class GridBelief(eqx.Module):
+class GridBelief(AbstractBelief):
     """The exact posterior over the cells of a regular grid (optionally times a log-rate axis).
 
     Atom ``(i_1, ..., i_d[, r])`` sits at position ``lo + i * spacing`` (m, or cells for a
-    :class:`HitModel`) with log emission rate ``log_rates[r]`` when a rate axis is present.
-    Same interface as :class:`~infomarl.inference.ParticleBelief` for the information utilities
-    and planners: :meth:`mean`, :meth:`cov`, :meth:`entropy`, :meth:`sample`, :meth:`update`,
-    :meth:`expected_information_gain` (exact for discrete outcomes). Stack many beliefs (one
-    per agent or episode) with a leading axis of ``log_probs`` and ``jax.vmap`` the methods.
+    :class:`~infomarl.plumes.HitModel`) with log emission rate ``log_rates[r]`` when a rate
+    axis is present.
+    An :class:`~infomarl.inference.belief.AbstractBelief` like
+    :class:`~infomarl.inference.ParticleBelief`, so the information utilities and planners take
+    either: :meth:`mean`, :meth:`cov`, :meth:`entropy`, :meth:`to_particles`,
+    :meth:`exact_information_gain` (exact for the hit model and for discrete outcomes), plus
+    :meth:`sample`, :meth:`update`. Stack many beliefs (one per agent or episode) with a
+    leading axis of ``log_probs`` and ``jax.vmap`` the methods.
 
     Attributes:
         log_probs: ``[*shape]`` or ``[*shape, R]`` normalized log-probabilities (``-inf`` =
@@ -563,7 +257,7 @@ class GridBelief(eqx.Module):
 
     # -- likelihoods -------------------------------------------------------------------------
     def _check_model(self, model) -> None:
-        if isinstance(model, HitModel):
+        if isinstance(model, _otto.HitModel):
             if self.has_rate_axis or self.shape != model.shape:
                 raise ValueError(f"a HitModel on {model.shape} cells needs a GridBelief of "
                                  f"shape {model.shape} without rate axis, got "
@@ -588,14 +282,15 @@ class GridBelief(eqx.Module):
         """``log p(y | atom)`` of one measurement for every atom (shape of ``log_probs``).
 
         Args:
-            model: a :class:`HitModel` (``where`` a cell, int ``[d]``; ``y`` a hit count; the
-                agent's own cell gets ``-inf``: the source is not there) or a ``Scenario``
+            model: a :class:`~infomarl.plumes.HitModel` (``where`` a cell, int ``[d]``; ``y`` a
+                hit count; the agent's own cell gets ``-inf``: the source is not there) or a
+                ``Scenario``
                 (``where`` a position ``[2]`` in m; ``y`` the sensor's measurement).
             where: see ``model``.
             y: the measurement.
         """
         self._check_model(model)
-        if isinstance(model, HitModel):
+        if isinstance(model, _otto.HitModel):
             cell = jnp.asarray(where, jnp.int32)
             hit = jnp.clip(jnp.asarray(y, jnp.int32), 0, model.num_hits - 1)
             return model.hit_log_likelihood_of(cell, hit)
@@ -611,7 +306,8 @@ class GridBelief(eqx.Module):
         measurement that every atom finds impossible leaves the belief unchanged.
 
         Args:
-            model: a :class:`HitModel` or a ``Scenario`` (see :meth:`log_likelihood`).
+            model: a :class:`~infomarl.plumes.HitModel` or a ``Scenario`` (see
+                :meth:`log_likelihood`).
             where: cell(s) ``[d]`` / ``[K, d]`` (hit model) or position(s) ``[2]`` /
                 ``[K, 2]`` (m, scenario).
             y: measurement(s), ``[]`` or ``[K]``.
@@ -624,13 +320,13 @@ class GridBelief(eqx.Module):
         where = jnp.asarray(where)
         y = jnp.asarray(y)
         if is_concrete(where, y, mask):
-            width = model.dims if isinstance(model, HitModel) else 2
+            width = model.dims if isinstance(model, _otto.HitModel) else 2
             keep = np.ones(y.shape, bool) if mask is None else np.broadcast_to(
                 np.asarray(mask, bool), y.shape)
             if where.shape[-1:] != (width,) or where.ndim > 2 or y.shape != where.shape[:-1]:
                 raise ValueError(f"`where` must be [{width}] or [K, {width}] and `y` [] or "
                                  f"[K], got shapes {where.shape} and {y.shape}")
-            if isinstance(model, HitModel):
+            if isinstance(model, _otto.HitModel):
                 w = np.asarray(where)[keep]
                 if not np.all((w >= 0) & (w < model.grid_size)):
                     raise ValueError(f"`where` must be cells inside the grid, got {w!r}")
@@ -656,7 +352,7 @@ class GridBelief(eqx.Module):
         return GridBelief(lp, self.lo, self.spacing, self.log_rates)
 
     # -- expected information gain -----------------------------------------------------------
-    def outcome_probabilities(self, model: HitModel, cells: ArrayLike) -> tuple[Array, Array]:
+    def outcome_probabilities(self, model: _otto.HitModel, cells: ArrayLike) -> tuple[Array, Array]:
         """Joint outcome distribution of agents in ``cells`` (int ``[K, d]``), hit model.
 
         Each agent's outcome is a hit ``0 .. H-1`` or ``H`` = "found" (the source is in its
@@ -675,135 +371,129 @@ class GridBelief(eqx.Module):
         axes = tuple(range(q.ndim - self.dims, q.ndim))
         return q, jnp.sum(q, axes)
 
-    def _hit_eig(self, model: HitModel, sets: Array) -> Array:
-        p = self.probs()
-
-        def one(cells):
-            _, po = self.outcome_probabilities(model, cells)
-            h_out = -jnp.sum(xlogy(po, po))
-            h_cond = sum(jnp.sum(p * model.conditional_entropy(cells[k]))
-                         for k in range(cells.shape[0]))
-            return jnp.maximum(h_out - h_cond, 0.0)
-
-        return jax.vmap(one)(sets)
-
-    def _scenario_eig(self, scenario: Scenario, sets: Array, num_values: int
-                      ) -> tuple[Array, Array]:
-        sensor = scenario.sensor
-        p = self.probs()
-        values = jnp.arange(num_values, dtype=_float())
-
-        def one(xy):  # xy [J, 2]
-            means = self._scenario_means(scenario, xy)  # [J, *atoms]
-            if isinstance(sensor, PoissonSensor):
-                rate = sensor.rate(means)
-                lik = jnp.exp(jax.vmap(lambda v: sensor.log_likelihood(v, means))(values))
-                del rate
-            else:
-                pd = sensor.detection_probability(means)
-                lik = jnp.stack([1.0 - pd, pd])  # [2, J, *atoms]
-            q = p
-            h_cond = 0.0
-            for j in range(xy.shape[0]):
-                lj = lik[:, j]
-                h_cond = h_cond - jnp.sum(p * jnp.sum(xlogy(lj, lj), 0))
-                q = q[..., None, *([slice(None)] * (self.dims + 1))] * lj
-            po = jnp.sum(q, tuple(range(q.ndim - self.dims - 1, q.ndim)))
-            # Conditional entropy restricted to the summed outcomes: the truncated sum below
-            # equals the particle exact sum (same truncation, tail reported separately).
-            eig = -jnp.sum(xlogy(po, po)) - h_cond
-            return jnp.maximum(eig, 0.0), jnp.clip(1.0 - jnp.sum(po), 0.0, 1.0)
-
-        return jax.vmap(one)(sets)
-
-    def expected_information_gain(self, key: PRNGKey, scenario, candidates: ArrayLike,
-                                  num_outcomes: int = 64, *, joint: bool = False,
-                                  max_count: int | None = None,
-                                  tail_eps: float = POISSON_TAIL_EPS):
-        """Exact expected information gain (nats) of a measurement at each candidate.
-
-        ``EIG(c) = H(outcome at c) - E_atom H(outcome at c | atom)``, an exact sum over the
-        atoms and the outcomes: for a :class:`HitModel` the outcomes are the hits ``0..H-1``
-        and "found" (the source in the candidate cell, which ends a search), so
-        ``H(belief) - EIG`` is infotaxis' expected entropy after the move; for a ``Scenario``
-        with a ``PoissonSensor`` (counts ``0..C``, ``C`` as in
-        :func:`infomarl.inference.information.expected_information_gain`, the left-out mass in
-        ``tail_mass``) or a ``ThresholdSensor``, the sensor's outcomes, equal to the particle
-        belief's exact sum on the same atoms. Other sensors fall back to the particle Monte
-        Carlo estimate on :meth:`to_particles` (then ``key`` and ``num_outcomes`` matter).
-
-        Args:
-            key: PRNG key (Monte Carlo fallback only).
-            scenario: a :class:`HitModel` or a ``Scenario``.
-            candidates: ``[K, d]`` cells (hit model, int) or ``[K, 2]`` positions (m); with
-                ``joint=True``, ``[K, .]`` is one set measured together (``[B, K, .]``:
-                ``B`` sets).
-            num_outcomes: Monte Carlo outcomes (fallback only).
-            joint: treat ``candidates`` as joint sets.
-            max_count: Poisson truncation ``C`` (static; needed under ``jit``).
-            tail_eps: Poisson tail left out when ``max_count`` is ``None``.
-
-        Returns:
-            An ``EIGResult(eig, stderr, tail_mass)``: ``[K]``, ``[]`` or ``[B]``; ``stderr``
-            is 0 (exact).
-
-        Example:
-            >>> m = HitModel.otto(2, lambda_over_dx=1.0, r_dt=2.0)
-            >>> b = GridBelief(m.initial_log_belief()[1], (0.0, 0.0), (1.0, 1.0))
-            >>> res = b.expected_information_gain(None, m, jnp.array([[8, 9], [10, 9]]))
-            >>> bool(jnp.allclose(res.eig[0], res.eig[1], atol=1e-5))  # symmetric moves
-            True
-        """
-        from infomarl.inference.information import EIGResult, expected_information_gain
-
-        self._check_model(scenario)
+    def _candidate_sets(self, model, candidates: ArrayLike, joint: bool
+                        ) -> tuple[Array, tuple[int, ...]]:
+        """Candidates as sets ``[S, J, width]`` and the output shape, validated."""
         if not isinstance(joint, bool):
             raise TypeError(f"`joint` must be a bool, got {joint!r}")
-        width = scenario.dims if isinstance(scenario, HitModel) else 2
+        width = model.dims if isinstance(model, _otto.HitModel) else 2
         cand = jnp.asarray(candidates)
         shape = cand.shape
         ok = (len(shape) in (2, 3) if joint else len(shape) == 2) and shape[-1:] == (width,)
         if not ok or 0 in shape:
             raise ValueError(f"`candidates` must be [K, {width}]" + (" or [B, K, {width}]"
                              if joint else "") + f", got shape {shape}")
-        if joint:
-            sets = cand[None] if len(shape) == 2 else cand
-            out_shape = () if len(shape) == 2 else shape[:1]
-        else:
-            sets, out_shape = cand[:, None], shape[:1]
-        if isinstance(scenario, HitModel):
+        if isinstance(model, _otto.HitModel):
             if not jnp.issubdtype(cand.dtype, jnp.integer):
                 raise TypeError(f"`candidates` must be integer cells for a HitModel, got "
                                 f"{cand.dtype}")
             if is_concrete(cand) and not bool(np.all((np.asarray(cand) >= 0)
-                                                     & (np.asarray(cand) < scenario.grid_size))):
+                                                     & (np.asarray(cand) < model.grid_size))):
                 raise ValueError("`candidates` must be cells inside the grid")
-            eig = _hit_eig(self, scenario, sets.astype(jnp.int32))
-            zero = jnp.zeros_like(eig)
-            return EIGResult(eig.reshape(out_shape), zero.reshape(out_shape),
-                             zero.reshape(out_shape))
+            cand = cand.astype(jnp.int32)
+        else:
+            cand = cand.astype(_float())
+        if joint:
+            return (cand[None], ()) if len(shape) == 2 else (cand, shape[:1])
+        return cand[:, None], shape[:1]
+
+    def _num_outcomes(self, scenario: Scenario, sets: Array, max_count: int | None,
+                      tail_eps: float) -> int | None:
+        """How many outcomes ``0..V-1`` the exact sum runs over, from the sensor's
+        ``outcome_support`` (``None``: no finite support, e.g. a continuous sensor)."""
         sensor = scenario.sensor
-        sets = sets.astype(_float())
-        if isinstance(sensor, ThresholdSensor):
-            num_values = 2
-        elif isinstance(sensor, PoissonSensor):
-            if max_count is None:
-                if not is_concrete(self.log_probs, sets, scenario):
-                    raise ValueError("`max_count` must be given for a PoissonSensor under jit")
-                rmax = float(_max_rate(self, scenario, sets.reshape(-1, 2)))
-                if not 0.0 < float(tail_eps) < 1.0:
-                    raise ValueError(f"`tail_eps` must be in (0, 1), got {tail_eps!r}")
-                max_count = _poisson_max_count(rmax, float(tail_eps))
-            elif isinstance(max_count, bool) or not isinstance(max_count, int | np.integer) \
+        if not sensor.discrete:
+            return None
+        bounded = sensor.outcome_support(None, tail_eps)  # a support whatever the mean, if any
+        if max_count is not None:
+            if isinstance(max_count, bool) or not isinstance(max_count, int | np.integer) \
                     or max_count < 0:
                 raise ValueError(f"`max_count` must be a non-negative int, got {max_count!r}")
-            num_values = int(max_count) + 1
+            return int(max_count) + 1 if bounded is None else min(int(max_count) + 1, bounded)
+        if bounded is not None:
+            return bounded
+        if not 0.0 < float(tail_eps) < 1.0:
+            raise ValueError(f"`tail_eps` must be in (0, 1), got {tail_eps!r}")
+        if not is_concrete(self.log_probs, sets, scenario):
+            raise ValueError(f"`max_count` must be given for a {type(sensor).__name__} under "
+                             "jit")
+        max_mean = float(_max_mean(self, scenario, sets.reshape(-1, 2)))
+        return sensor.outcome_support(max_mean, float(tail_eps))
+
+    def exact_information_gain(self, model, candidates: ArrayLike, *, joint: bool = False,
+                               max_count: int | None = None,
+                               tail_eps: float = POISSON_TAIL_EPS) -> EIGResult | None:
+        """Exact expected information gain (nats) of a measurement at each candidate.
+
+        ``EIG(c) = H(outcome at c) - E_atom H(outcome at c | atom)``, an exact sum over the
+        atoms and the outcomes. For a :class:`~infomarl.plumes.HitModel` the outcomes are the
+        hits ``0..H-1`` and "found" (the source in the candidate cell, which ends a search),
+        so ``H(belief) - EIG`` is infotaxis' expected entropy after the move. For a
+        ``Scenario`` they are the sensor's outcomes ``0..V-1`` from its ``outcome_support``
+        (a detector's two; Poisson counts up to ``max_count``, or cut where the tail at the
+        largest mean falls below ``tail_eps``, the left-out mass in ``tail_mass``), the same
+        sum as the particle belief's exact path on these atoms; a sensor without a finite
+        support (a continuous one) gives ``None``: Monte Carlo on :meth:`to_particles` is
+        then the estimate (what
+        :func:`~infomarl.inference.information.expected_information_gain` does).
+
+        Args:
+            model: a :class:`~infomarl.plumes.HitModel` or a ``Scenario``.
+            candidates: ``[K, d]`` cells (hit model, int) or ``[K, 2]`` positions (m); with
+                ``joint=True``, ``[K, .]`` is one set measured together (``[B, K, .]``:
+                ``B`` sets).
+            joint: treat ``candidates`` as joint sets.
+            max_count: largest count summed over (static; needed under ``jit`` for counts).
+            tail_eps: tail left out of an unbounded support when ``max_count`` is ``None``.
+
+        Returns:
+            An ``EIGResult(eig, stderr, tail_mass)`` of shape ``[K]``, ``[]`` or ``[B]``
+            (``stderr`` 0: exact), or ``None`` (see above).
+        """
+        self._check_model(model)
+        sets, out_shape = self._candidate_sets(model, candidates, joint)
+        if isinstance(model, _otto.HitModel):
+            eig = _hit_information_gain(self, model, sets)
+            tail = jnp.zeros_like(eig)
         else:
-            return expected_information_gain(key, self.to_particles(), scenario, candidates,
-                                             num_outcomes, joint=joint)
-        eig, tail = _scenario_eig(self, scenario, sets, num_values)
+            num_values = self._num_outcomes(model, sets, max_count, tail_eps)
+            if num_values is None:
+                return None
+            eig, tail = _scenario_information_gain(self, model, sets, num_values)
         return EIGResult(eig.reshape(out_shape), jnp.zeros_like(eig).reshape(out_shape),
                          tail.reshape(out_shape))
+
+    def expected_information_gain(self, key: PRNGKey | None, model, candidates: ArrayLike,
+                                  num_outcomes: int = 64, *, joint: bool = False,
+                                  max_count: int | None = None,
+                                  tail_eps: float = POISSON_TAIL_EPS) -> EIGResult:
+        """Exact expected information gain (nats) at each candidate: see
+        :meth:`exact_information_gain`.
+
+        For a continuous sensor the grid has no exact sum; use
+        :func:`infomarl.inference.information.expected_information_gain` (Monte Carlo over
+        the grid's atoms). ``key`` and ``num_outcomes`` are not used (the signature follows
+        that function).
+
+        Raises:
+            ValueError: a ``Scenario`` whose sensor has no finite outcome support.
+
+        Example:
+            >>> from infomarl.plumes import HitModel
+            >>> m = HitModel.otto(2, lambda_over_dx=1.0, r_dt=2.0)
+            >>> b = GridBelief(m.initial_log_belief()[1], (0.0, 0.0), (1.0, 1.0))
+            >>> res = b.expected_information_gain(None, m, jnp.array([[8, 9], [10, 9]]))
+            >>> bool(jnp.allclose(res.eig[0], res.eig[1], atol=1e-5))  # symmetric moves
+            True
+        """
+        res = self.exact_information_gain(model, candidates, joint=joint, max_count=max_count,
+                                          tail_eps=tail_eps)
+        if res is None:
+            raise ValueError(f"a GridBelief sums the EIG exactly over discrete outcomes only; "
+                             f"for a {type(model.sensor).__name__} use "
+                             "infomarl.inference.information.expected_information_gain "
+                             "(Monte Carlo over the grid's atoms)")
+        return res
 
 
 @jax.jit
@@ -816,20 +506,55 @@ def _update(belief: GridBelief, model, where: Array, y: Array, mask: Array) -> G
     return GridBelief(lp, belief.lo, belief.spacing, belief.log_rates)
 
 
+
 @jax.jit
-def _hit_eig(belief: GridBelief, model: HitModel, sets: Array) -> Array:
-    return belief._hit_eig(model, sets)
+def _hit_information_gain(belief: GridBelief, model: _otto.HitModel, sets: Array) -> Array:
+    """Exact EIG ``[S]`` of each set of cells ``sets[S, J, d]`` under a hit model."""
+    p = belief.probs()
+
+    def one(cells):
+        _, po = belief.outcome_probabilities(model, cells)
+        h_out = -jnp.sum(xlogy(po, po))
+        h_cond = sum(jnp.sum(p * model.conditional_entropy(cells[k]))
+                     for k in range(cells.shape[0]))
+        return jnp.maximum(h_out - h_cond, 0.0)
+
+    return jax.vmap(one)(sets)
 
 
 @partial(jax.jit, static_argnames=("num_values",))
-def _scenario_eig(belief: GridBelief, scenario: Scenario, sets: Array, num_values: int):
-    return belief._scenario_eig(scenario, sets, num_values)
+def _scenario_information_gain(belief: GridBelief, scenario: Scenario, sets: Array,
+                               num_values: int) -> tuple[Array, Array]:
+    """Exact EIG and left-out outcome mass ``[S]`` of position sets ``sets[S, J, 2]`` over
+    the outcomes ``0..num_values-1`` of the scenario's sensor."""
+    sensor = scenario.sensor
+    p = belief.probs()
+    values = jnp.arange(num_values, dtype=_float())
+    k = belief.dims + 1
+
+    def one(xy):  # xy [J, 2]
+        means = belief._scenario_means(scenario, xy)  # [J, *atoms]
+        lik = jnp.exp(jax.vmap(lambda v: sensor.log_likelihood(v, means))(values))  # [V, J, ...]
+        q = p
+        h_cond = 0.0
+        for j in range(xy.shape[0]):
+            lj = lik[:, j]
+            h_cond = h_cond - jnp.sum(p * jnp.sum(xlogy(lj, lj), 0))
+            q = q[..., None, *([slice(None)] * k)] * lj
+        po = jnp.sum(q, tuple(range(q.ndim - k, q.ndim)))
+        # Conditional entropy restricted to the summed outcomes: the truncated sum equals the
+        # particle exact sum (same truncation, tail reported separately).
+        eig = -jnp.sum(xlogy(po, po)) - h_cond
+        return jnp.maximum(eig, 0.0), jnp.clip(1.0 - jnp.sum(po), 0.0, 1.0)
+
+    return jax.vmap(one)(sets)
 
 
 @jax.jit
-def _max_rate(belief: GridBelief, scenario: Scenario, xy: Array) -> Array:
-    rate = scenario.sensor.rate(belief._scenario_means(scenario, xy))
-    return jnp.max(jnp.where(jnp.isfinite(belief.log_probs), rate, 0.0))
+def _max_mean(belief: GridBelief, scenario: Scenario, xy: Array) -> Array:
+    """The largest mean signal at ``xy[n, 2]`` over the atoms of positive probability."""
+    means = belief._scenario_means(scenario, xy)
+    return jnp.max(jnp.where(jnp.isfinite(belief.log_probs), means, -jnp.inf))
 
 
 @jax.jit

@@ -4,9 +4,11 @@ Each sensor is an ``equinox.Module`` whose :meth:`distribution` returns a numpyr
 distribution; ``log_likelihood``, ``sample`` and ``Scenario.numpyro_model`` all use it, so the
 filter, NUTS and the EIG estimators share one definition of the measurement model.
 
-Each sensor also answers what the expected-information-gain estimators
-(:func:`infomarl.inference.expected_information_gain`) need of it, so a new sensor is added
-here and nowhere else:
+A sensor of one's own needs only ``distribution`` and ``check_measurement``
+(:class:`~infomarl.plumes.base.AbstractSensor` derives the rest). The sensors here also
+override what the expected-information-gain estimators
+(:func:`infomarl.inference.expected_information_gain`) ask of a sensor, with tables that
+split the likelihood:
 
 * ``outcome_support(max_mean, tail_eps)``: the number ``V`` of outcomes ``0..V-1`` an exact
   sum runs over (discrete sensors), ``None`` for continuous ones;
@@ -34,15 +36,14 @@ import numpyro.distributions as dist
 from jax.scipy.special import gammaln, xlogy
 
 from infomarl._validation import check_finite, check_positive, is_concrete
-from infomarl.plumes.base import AbstractSensor
+from infomarl.plumes.base import IMPOSSIBLE_LOG_LIKELIHOOD, AbstractSensor
 from infomarl.types import Array, ArrayLike
 
 __all__ = ["GaussianSensor", "LogNormalSensor", "PoissonSensor", "ThresholdSensor"]
 
 
 _LOG_2PI = math.log(2.0 * math.pi)
-# The finite score of an impossible outcome in ``grid_log_likelihood``: exp of it is exactly 0.
-_IMPOSSIBLE = -1e30
+_IMPOSSIBLE = IMPOSSIBLE_LOG_LIKELIHOOD
 
 
 def _check_param(name: str, value, *, allow_zero: bool = False) -> None:
@@ -131,10 +132,6 @@ class GaussianSensor(AbstractSensor):
     def check_measurement(self, y: ArrayLike, name: str = "y") -> None:
         check_finite(name, y)
 
-    def outcome_support(self, max_mean: float | None = None, tail_eps: float = 1e-6) -> None:
-        """``None``: the outcomes are continuous (the EIG uses Monte Carlo)."""
-        return None
-
     def noise_table(self, mean: ArrayLike) -> tuple[Array, Array, Array]:
         """``(mean, 1 / std, -log std - log(2 pi) / 2)``, elementwise in ``mean``."""
         mean = jnp.asarray(mean)
@@ -183,10 +180,6 @@ class LogNormalSensor(AbstractSensor):
             raise ValueError(
                 f"`{name}` must be strictly positive for a LogNormalSensor, got {np.asarray(y)!r}"
             )
-
-    def outcome_support(self, max_mean: float | None = None, tail_eps: float = 1e-6) -> None:
-        """``None``: the outcomes are continuous (the EIG uses Monte Carlo)."""
-        return None
 
     def noise_table(self, mean: ArrayLike) -> tuple[Array]:
         """``(log(max(mean, 0) + floor),)``: the location of ``log y``."""

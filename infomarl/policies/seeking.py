@@ -22,7 +22,8 @@ from jax.scipy.special import xlogy
 
 from infomarl._validation import is_concrete
 from infomarl.envs.source_seeking import SeekingView, SourceSeeking, grid_moves
-from infomarl.inference.grid import GridBelief, HitModel
+from infomarl.inference.grid import GridBelief
+from infomarl.plumes.otto import HitModel
 from infomarl.tree import take
 from infomarl.types import Array, PRNGKey
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from infomarl.envs import MatrixGame, PlumeSearch, SourceSeeking
-from infomarl.inference.grid import HitModel
+from infomarl.plumes.otto import HitModel
 from infomarl.plumes.scenarios import default_scenario
 from infomarl.policies.heuristics import cost_weight_motion
 from infomarl.policies.hybrid import HybridPlumeSearch

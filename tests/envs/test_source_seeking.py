@@ -8,7 +8,7 @@ from scipy import stats
 
 from infomarl.envs import SourceSeeking
 from infomarl.envs.source_seeking import grid_moves
-from infomarl.inference.grid import HitModel, otto_mean_hits
+from infomarl.plumes.otto import HitModel, otto_mean_hits
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,7 @@ from infomarl.experiments.seek import (
     run_seek,
     summarize,
 )
-from infomarl.inference.grid import HitModel
+from infomarl.plumes.otto import HitModel
 from infomarl.policies.seeking import make_seeking_policy
 
 # OTTO's own code, 200 episodes on 2-D, lambda_over_dx = 1, R_dt = 2 (grid 19, H = 4): mean

@@ -9,7 +9,7 @@ import pytest
 from scipy import special, stats
 
 from infomarl.inference import information
-from infomarl.inference.grid import GridBelief, HitModel, otto_mean_hits
+from infomarl.inference.grid import GridBelief
 from infomarl.plumes import (
     IsotropicPlume,
     PoissonSensor,
@@ -18,6 +18,7 @@ from infomarl.plumes import (
     SourcePrior,
     ThresholdSensor,
 )
+from infomarl.plumes.otto import HitModel, otto_mean_hits
 
 RTOL = 2e-4 if jnp.result_type(float) == jnp.float32 else 1e-9
 

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from infomarl.envs.source_seeking import SourceSeeking, grid_moves
-from infomarl.inference.grid import GridBelief, HitModel
+from infomarl.inference.grid import GridBelief
+from infomarl.plumes.otto import HitModel
 from infomarl.tree import take
 
 # ``infomarl.policies.seeking`` the attribute is the re-exported function; the module:

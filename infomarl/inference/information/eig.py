@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 from functools import partial
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +15,7 @@ import numpy as np
 from jax.scipy.special import logsumexp
 
 from infomarl._validation import as_float_array, check_finite, check_positive_int, is_concrete
-from infomarl.inference.belief import ParticleBelief
+from infomarl.inference.belief import POISSON_TAIL_EPS, AbstractBelief, EIGResult, ParticleBelief
 from infomarl.inference.information._samples import (
     check_belief,
     check_log_weights,
@@ -28,27 +27,7 @@ from infomarl.types import Array, ArrayLike, PRNGKey
 
 __all__ = ["EIGResult", "EIG_METHODS", "POISSON_TAIL_EPS", "expected_information_gain"]
 
-#: Default truncation of the Poisson outcome sum: counts are summed up to the smallest ``C``
-#: with ``P(Y > C | lambda_max) <= POISSON_TAIL_EPS`` (see :func:`expected_information_gain`).
-POISSON_TAIL_EPS = 1e-6
 EIG_METHODS = ("auto", "exact", "mc")
-
-
-class EIGResult(NamedTuple):
-    """An expected-information-gain estimate.
-
-    Attributes:
-        eig: the EIG (nats); shape ``[K]`` for ``K`` single candidates, ``[]`` for one joint
-            set, ``[B]`` for ``B`` joint sets.
-        stderr: its Monte Carlo standard error (nats), same shape; ``0`` for exact sums.
-        tail_mass: for exact sums over truncated outcomes (Poisson), the probability under the
-            particle mixture of the outcomes left out; ``0`` otherwise. The truncated sum
-            under-estimates the EIG by at most ``tail_mass * max_i log(1 / w_i)``.
-    """
-
-    eig: Array
-    stderr: Array
-    tail_mass: Array
 
 
 # A finite floor for log-weights: zero weights stay exactly 0 after ``exp``, with no NaN.
@@ -264,17 +243,17 @@ def expected_information_gain(
     cached jitted functions (compiled once per shape and sensor type); calling this under
     your own ``jit`` is fine too.
 
-    Other beliefs: when ``belief`` is not a ``ParticleBelief`` (e.g. a ``GridBelief``, the
-    exact posterior on a grid), the call is dispatched to
-    ``belief.expected_information_gain(key, scenario, candidates, num_outcomes=num_outcomes,
-    joint=joint)``, which returns an :class:`EIGResult` of the same shapes; ``method``,
-    ``max_count``, ``tail_eps`` and ``max_outcomes`` apply to particle beliefs only.
+    Other beliefs: any :class:`~infomarl.inference.belief.AbstractBelief`. One that sums the
+    EIG exactly itself answers first (``belief.exact_information_gain``: a ``GridBelief`` for
+    its ``HitModel`` and for discrete sensors of a ``Scenario``; not with ``method="mc"``);
+    otherwise the estimators above run on ``belief.to_particles()``.
 
     Args:
         key: PRNG key (used by the Monte Carlo path only).
-        belief: the current ``ParticleBelief`` (``N`` particles), or another belief with an
-            ``expected_information_gain`` method (see above).
-        scenario: the ``Scenario`` (plume, sensor, prior; the prior is not used).
+        belief: the current belief: a ``ParticleBelief`` (``N`` particles) or another
+            ``AbstractBelief`` (see above).
+        scenario: the ``Scenario`` (plume, sensor, prior; the prior is not used), or a model
+            the belief answers for itself (a ``HitModel`` for a ``GridBelief``).
         candidates: positions (m). ``[K, 2]``: ``K`` separate candidates, one EIG each.
             With ``joint=True``: ``[K, 2]`` is *one* set of ``K`` measurements taken together
             (e.g. by ``K`` agents at once) and the result is the EIG of the joint outcome, not
@@ -305,16 +284,19 @@ def expected_information_gain(
         >>> res.eig.shape, bool(res.eig[1] > 0)
         ((2,), True)
     """
-    if not isinstance(belief, ParticleBelief):
-        if getattr(type(belief), "expected_information_gain", None) is None:
-            raise TypeError("`belief` must be a ParticleBelief or a belief with an "
-                            f"expected_information_gain method, got {type(belief).__name__}")
-        return belief.expected_information_gain(key, scenario, candidates,
-                                                num_outcomes=num_outcomes, joint=joint)
-    check_belief("belief", belief)
+    method = check_method(method, EIG_METHODS)
+    if not isinstance(belief, AbstractBelief):
+        raise TypeError("`belief` must be a belief (an AbstractBelief such as ParticleBelief or "
+                        f"GridBelief), got {type(belief).__name__}")
+    if method != "mc":
+        own = belief.exact_information_gain(scenario, candidates, joint=joint,
+                                            max_count=max_count, tail_eps=tail_eps)
+        if own is not None:
+            return own
     if not isinstance(scenario, Scenario):
         raise TypeError(f"`scenario` must be a Scenario, got {type(scenario).__name__}")
-    method = check_method(method, EIG_METHODS)
+    belief = belief.to_particles()
+    check_belief("belief", belief)
     num_outcomes = check_positive_int("num_outcomes", num_outcomes)
     max_outcomes = check_positive_int("max_outcomes", max_outcomes)
     if not isinstance(joint, bool):

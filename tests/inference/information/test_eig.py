@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from infomarl.inference.belief import ParticleBelief
+from infomarl.inference.belief import AbstractBelief, ParticleBelief
 from infomarl.inference.information import (
     POISSON_TAIL_EPS,
     EIGResult,
@@ -163,9 +163,9 @@ def test_eig_informative_and_zero_for_point_mass(sensor):
 
 
 class PlainGaussianSensor(AbstractSensor):
-    """A sensor added outside the library: the EIG needs only its own methods. Its tables are
-    the plain ``(y,)`` and ``(mean,)`` and it offers no likelihood bound, so the Monte Carlo
-    log-sum-exp takes its two-pass fallback."""
+    """A sensor added outside the library, with only the two required methods: the EIG runs on
+    the default tables ``(y,)`` and ``(mean,)``, and without a likelihood bound (a density) the
+    Monte Carlo log-sum-exp takes its two-pass fallback."""
 
     sigma: float = 1.0
 
@@ -174,21 +174,6 @@ class PlainGaussianSensor(AbstractSensor):
 
     def check_measurement(self, y, name="y"):
         pass
-
-    def outcome_support(self, max_mean=None, tail_eps=1e-6):
-        return None
-
-    def noise_table(self, mean):
-        return (jnp.asarray(mean),)
-
-    def outcome_table(self, y):
-        return (jnp.asarray(y),)
-
-    def grid_log_likelihood(self, outcomes, noise):
-        return self.log_likelihood(outcomes[0], noise[0])
-
-    def log_likelihood_bound(self, outcomes, noise):
-        return None
 
 
 def test_a_new_sensor_needs_only_its_own_methods():
@@ -257,21 +242,54 @@ def test_eig_under_jit_and_no_recompile(caplog):
     assert not [r.message for r in caplog.records if "Compiling" in r.message]
 
 
-class RecordingBelief:
-    """Stands in for a non-particle belief (e.g. ``GridBelief``): it answers the EIG itself."""
+class ExactOnly(AbstractBelief):
+    """A belief that answers the EIG itself for one model: the dispatch must ask it first."""
 
-    def expected_information_gain(self, key, scenario, candidates, *, num_outcomes, joint):
-        self.call = (key, scenario, candidates, num_outcomes, joint)
-        return EIGResult(jnp.full(2, 0.5), jnp.zeros(2), jnp.zeros(2))
+    inner: ParticleBelief
+
+    def mean(self):
+        return self.inner.mean()
+
+    def cov(self):
+        return self.inner.cov()
+
+    def entropy(self):
+        return self.inner.entropy()
+
+    def to_particles(self):
+        return self.inner
+
+    def exact_information_gain(self, model, candidates, *, joint=False, max_count=None,
+                               tail_eps=POISSON_TAIL_EPS):
+        if model != "known":
+            return None
+        n = jnp.shape(candidates)[0]
+        return EIGResult(jnp.full(n, 0.5), jnp.zeros(n), jnp.zeros(n))
 
 
-def test_other_beliefs_answer_the_eig_themselves():
-    belief, scenario, key = RecordingBelief(), linear_scenario(), jax.random.key(0)
-    res = expected_information_gain(key, belief, scenario, SINGLE_ROWS[:2], 16, joint=True)
-    assert isinstance(res, EIGResult) and float(res.eig[0]) == 0.5
-    got_key, got_scenario, got_candidates, num_outcomes, joint = belief.call
-    assert got_key is key and got_scenario is scenario and (num_outcomes, joint) == (16, True)
-    np.testing.assert_array_equal(got_candidates, SINGLE_ROWS[:2])
+def test_beliefs_answer_first_then_the_estimators_run_on_their_particles():
+    inner, scenario, key = gaussian_prior_belief(256), linear_scenario(), jax.random.key(0)
+    belief = ExactOnly(inner)
+    own = expected_information_gain(key, belief, "known", SINGLE_ROWS[:2])
+    np.testing.assert_array_equal(np.asarray(own.eig), [0.5, 0.5])
+    # No exact answer: the Monte Carlo estimate on ``to_particles()``, the same key and
+    # particles giving the same numbers as the particle belief itself.
+    via = expected_information_gain(key, belief, scenario, SINGLE_ROWS, 32)
+    direct = expected_information_gain(key, inner, scenario, SINGLE_ROWS, 32)
+    np.testing.assert_array_equal(np.asarray(via.eig), np.asarray(direct.eig))
+    # method="mc" skips the belief's own answer; a model that is not a Scenario then fails.
+    with pytest.raises(TypeError, match="scenario"):
+        expected_information_gain(key, belief, "known", SINGLE_ROWS[:2], method="mc")
+
+
+def test_particle_entropy_is_the_entropy_of_the_weights():
+    belief = gaussian_prior_belief(64)
+    np.testing.assert_allclose(float(belief.entropy()), math.log(64), rtol=1e-6)
+    lw = jnp.log(jnp.array([0.5, 0.25, 0.25, 0.0]))
+    two = ParticleBelief(SourceParams(*(jnp.zeros(4),) * 3), lw)
+    np.testing.assert_allclose(float(two.entropy()), 1.5 * math.log(2), rtol=1e-6)
+    grad = jax.grad(lambda w: ParticleBelief(two.particles, w).entropy())(lw)
+    assert np.all(np.isfinite(np.asarray(grad)))
 
 
 # ---------------------------------------------------------------------------------------------
