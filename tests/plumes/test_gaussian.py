@@ -216,42 +216,8 @@ def test_clamped_within_min_distance():
 
 
 # ---------------------------------------------------------------------------------------------
-# Finite values and gradients everywhere
+# Gradients (finite everywhere: tests/plumes/test_plumes.py)
 # ---------------------------------------------------------------------------------------------
-GRAD_POINTS = {
-    "at_source": (0.0, 0.0),
-    "boundary_d0": (0.0, 3.0),
-    "boundary_d0_centre_offset": (0.0, 1e-3),
-    "upwind": (-20.0, 1.0),
-    "inside_min_distance": (0.5, 0.2),
-    "at_min_distance": (1.0, 0.0),
-    "downwind": (80.0, 2.0),
-    "far_downwind": (1e6, 0.0),
-    "far_crosswind": (1e6, 1e5),
-    "far_upwind": (-1e6, 0.0),
-}
-
-
-@eqx.filter_jit
-def value_and_grads(plume, params, xy):
-    """Concentration and its gradients w.r.t. the plume's numeric fields, the source and xy."""
-    f = lambda p, s, z: p.concentration(s, z)
-    return (f(plume, params, xy), eqx.filter_grad(f)(plume, params, xy),
-            jax.grad(f, argnums=1)(plume, params, xy), jax.grad(f, argnums=2)(plume, params, xy))
-
-
-@pytest.mark.parametrize("urban", [False, True])
-@pytest.mark.parametrize("xy", list(GRAD_POINTS.values()), ids=list(GRAD_POINTS))
-def test_finite_values_and_gradients(xy, urban):
-    plume = GaussianPlume(stability="F" if urban else "A", urban=urban, release_height=0.0,
-                          sensor_height=0.0)
-    src = SourceParams(jnp.array(0.0), jnp.array(0.0), jnp.array(0.0))
-    value, *grads = value_and_grads(plume, src, jnp.array(xy))
-    assert np.isfinite(value) and float(value) >= 0
-    for leaf in jax.tree_util.tree_leaves(grads):  # wind speed/direction, heights, source, xy
-        assert np.all(np.isfinite(leaf)), (xy, leaf)
-
-
 def test_gradient_matches_finite_difference():
     """The gradient w.r.t. the source position agrees with central differences (float64)."""
     with jax.enable_x64(True):

@@ -188,40 +188,8 @@ def test_no_wind_is_isotropic():
 
 
 # ---------------------------------------------------------------------------------------------
-# Finite values and gradients, batching
+# Overflow and batching (finite values and gradients everywhere: tests/plumes/test_plumes.py)
 # ---------------------------------------------------------------------------------------------
-GRAD_POINTS = {
-    "at_source": (0.0, 0.0),
-    "inside_detector": (0.3, -0.2),
-    "detector_edge": (1.0, 0.0),
-    "near": (3.0, 1.0),
-    "far_downwind": (1e6, 0.0),
-    "far_upwind": (-1e6, 0.0),
-    "far_crosswind": (0.0, 1e6),
-}
-
-
-@eqx.filter_jit
-def values_and_grads(plume, params, xy):
-    """Rate, log rate, and their gradients w.r.t. the plume's fields, the source and xy."""
-    f = lambda p, s, z: p.hit_rate(s, z)
-    g = lambda p, s, z: p.log_hit_rate(s, z)
-    grads = (eqx.filter_grad(f)(plume, params, xy), jax.grad(f, argnums=(1, 2))(plume, params, xy),
-             eqx.filter_grad(g)(plume, params, xy), jax.grad(g, argnums=(1, 2))(plume, params, xy))
-    return f(plume, params, xy), g(plume, params, xy), grads
-
-
-@pytest.mark.parametrize("dim", [2, 3])
-@pytest.mark.parametrize("xy", list(GRAD_POINTS.values()), ids=list(GRAD_POINTS))
-def test_finite_values_and_gradients(xy, dim):
-    src = SourceParams(jnp.array(0.0), jnp.array(0.0), jnp.array(0.0))
-    value, log_value, grads = values_and_grads(IsotropicPlume(dim=dim), src, jnp.array(xy))
-    assert np.isfinite(value) and float(value) >= 0
-    assert np.isfinite(log_value)
-    for leaf in jax.tree_util.tree_leaves(grads):
-        assert np.all(np.isfinite(leaf)), leaf
-
-
 def test_far_downwind_no_overflow():
     """Strong wind: exp(u V / 2D) alone overflows float32 (e^150), the log-space rate does not."""
     case = dict(diffusivity=1.0, lifetime=100.0, wind_speed=6.0, wind_direction=0.0,
