@@ -321,3 +321,33 @@ def test_public_eig_dispatches_to_the_grid_belief():
     via = information.expected_information_gain(jax.random.key(0), b, m, cand)
     np.testing.assert_allclose(np.asarray(via.eig),
                                np.asarray(b.expected_information_gain(None, m, cand).eig))
+
+
+def test_continuous_sensors_go_to_monte_carlo_on_the_atoms():
+    from infomarl.plumes import GaussianSensor
+
+    sc = _scenario(GaussianSensor(sigma=0.05))
+    b = GridBelief.from_prior(sc, (6, 4))
+    cand = jnp.array([[2.0, 2.0], [9.0, 5.0]])
+    # The grid has no exact sum for a density: it says so, and where to go instead ...
+    assert b.exact_information_gain(sc, cand) is None
+    with pytest.raises(ValueError, match="information.expected_information_gain"):
+        b.expected_information_gain(None, sc, cand)
+    # ... which runs the particle Monte Carlo on the grid's atoms, the same numbers.
+    key = jax.random.key(3)
+    via = information.expected_information_gain(key, b, sc, cand, 64)
+    direct = information.expected_information_gain(key, b.to_particles(), sc, cand, 64)
+    np.testing.assert_array_equal(np.asarray(via.eig), np.asarray(direct.eig))
+
+
+def test_hit_model_moved_to_plumes_with_a_warning():
+    import infomarl.inference
+    import infomarl.inference.grid as grid
+    from infomarl import plumes
+
+    for module, name in ((grid, "HitModel"), (grid, "otto_mean_hits"),
+                         (infomarl.inference, "HitModel")):
+        with pytest.warns(DeprecationWarning, match=f"infomarl.plumes.{name}"):
+            assert getattr(module, name) is getattr(plumes, name)
+    with pytest.raises(AttributeError):
+        grid.NoSuchName  # noqa: B018

@@ -5,11 +5,18 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpyro.distributions as dist
 import pytest
 from scipy import stats
 from scipy.special import expit
 
-from infomarl.plumes import GaussianSensor, LogNormalSensor, PoissonSensor, ThresholdSensor
+from infomarl.plumes import (
+    AbstractSensor,
+    GaussianSensor,
+    LogNormalSensor,
+    PoissonSensor,
+    ThresholdSensor,
+)
 
 RTOL = 1e-5
 # A log-likelihood is a sum of O(1-10) terms, each rounded in float32 (eps 1.2e-7); near a
@@ -242,6 +249,8 @@ def test_poisson_outcome_support_is_the_tail_bound(dt, background, max_mean, eps
     c = sensor.outcome_support(max_mean, eps) - 1
     assert stats.poisson.sf(c, rate) <= eps
     assert c == 0 or stats.poisson.sf(c - 1, rate) > eps
+    # The default of a user's sensor, read from the distribution, finds the same cut.
+    assert AbstractSensor.outcome_support(sensor, max_mean, eps) == c + 1
     assert sensor.outcome_support(None) is None  # unbounded without a bound on the mean
     with pytest.raises(ValueError, match="tail_eps"):
         sensor.outcome_support(1.0, 0.0)
@@ -251,6 +260,52 @@ def test_outcome_supports():
     assert ThresholdSensor(threshold=1.0).outcome_support(None) == 2
     assert GaussianSensor(sigma=1.0).outcome_support(5.0) is None
     assert LogNormalSensor(sigma=1.0).outcome_support(5.0) is None
+    # The defaults, from the distribution's support: boolean, a bounded interval, none.
+    assert AbstractSensor.outcome_support(ThresholdSensor(threshold=1.0), None) == 2
+    assert AbstractSensor.outcome_support(BinomialSensor(), None) == 8
+    assert AbstractSensor.outcome_support(GaussianSensor(sigma=1.0), 5.0) is None
+
+
+class BinomialSensor(AbstractSensor):
+    """Seven trials, each detecting with probability ``mean / (1 + mean)``."""
+
+    discrete = True
+
+    def distribution(self, mean):
+        mean = jnp.maximum(jnp.asarray(mean), 0.0)
+        return dist.Binomial(7, probs=mean / (1.0 + mean))
+
+    def check_measurement(self, y, name="y"):
+        pass
+
+
+def test_default_tables_of_a_user_sensor_match_scipy():
+    y, mean = np.arange(8.0)[:, None], np.array([[0.05, 0.3, 1.0, 4.0]])
+    sensor = BinomialSensor()
+    got = np.asarray(sensor.grid_log_likelihood(sensor.outcome_table(jnp.asarray(y)),
+                                                sensor.noise_table(jnp.asarray(mean))))
+    want = stats.binom.logpmf(y, 7, mean / (1.0 + mean))
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+    assert sensor.log_likelihood_bound((), (jnp.asarray(mean),)) == (0.0, 0.0)
+
+
+@pytest.mark.parametrize(("sensor", "y"), TABLE_CASES, ids=TABLE_IDS)
+def test_default_tables_agree_with_the_overrides(sensor, y):
+    # The defaults of AbstractSensor (what a user's sensor gets) applied to each built-in
+    # sensor give the same grid log-likelihood as its hand-written tables, and a bound that
+    # holds: (0, 0) for probability masses, none for densities.
+    mean = np.concatenate([[0.0], np.random.default_rng(1).uniform(0, 3, 20)])
+    y, mean = jnp.asarray(y, jnp.float32)[:, None], jnp.asarray(mean, jnp.float32)[None, :]
+    outcomes, noise = AbstractSensor.outcome_table(sensor, y), AbstractSensor.noise_table(
+        sensor, mean)
+    got = np.asarray(AbstractSensor.grid_log_likelihood(sensor, outcomes, noise))
+    want = np.asarray(sensor.grid_log_likelihood(sensor.outcome_table(y),
+                                                 sensor.noise_table(mean)))
+    impossible = want <= -1e29
+    assert np.all(got[impossible] <= -1e29) and np.all(np.isfinite(got))
+    np.testing.assert_allclose(got[~impossible], want[~impossible], rtol=RTOL, atol=10 * ATOL)
+    bound = AbstractSensor.log_likelihood_bound(sensor, outcomes, noise)
+    assert (bound == (0.0, 0.0)) if sensor.discrete else bound is None
 
 
 # ---------------------------------------------------------------------------------------------

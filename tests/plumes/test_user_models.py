@@ -99,6 +99,7 @@ def test_a_ten_line_sensor_and_plume_localize_the_source(filtered):
     assert np.all(np.abs(mean - np.asarray(TRUTH.stack())) <= 4.0 * sd), (mean, sd)
 
 
+@pytest.mark.slow  # NUTS, as the other NUTS tests (tests/inference/test_mcmc.py)
 def test_nuts_agrees_with_the_filter(data, filtered):
     result = mcmc.nuts(jax.random.key(2), SCENARIO, XY, data, num_samples=200,
                        num_warmup=200, num_chains=2, init=filtered, warn=False)
