@@ -145,7 +145,7 @@ def _eig_exact(belief: ParticleBelief, scenario: Scenario, sets: Array,
     barrier = jax.lax.optimization_barrier
     # Two passes over [S, G, N], each one fused reduction over the particles. The barriers keep
     # XLA from sharing the passes' elementwise work or merging the later sums over outcomes
-    # into them, either of which materialises [S, G, N] arrays (4x slower on the CPU).
+    # into them, either of which materialises [S, G, N] arrays.
     # Pass 1: p(y_g) = sum_n w_n p(y_g | theta_n). A pmf is <= 1 and the weights are
     # normalized, so no stabiliser is needed; outcomes whose mixture probability underflows
     # (< 1e-38 in float32) contribute nothing.

@@ -46,8 +46,8 @@ def _sum_small(x: Array) -> Array:
     """The sum of all elements of ``x``, as ``x[0] + x[1] + ...`` when there are few.
 
     Under the batching of :func:`_nmc` a sum over a short event axis becomes a reduction over
-    a minor axis of length ``K``, which XLA's CPU backend does not vectorise (8x slower on the
-    linear-Gaussian case); separate slices keep the inner loop running along the batch.
+    a minor axis of length ``K``, which XLA's CPU backend does not vectorise; separate slices
+    keep the inner loop running along the batch.
     """
     flat = jnp.reshape(x, (-1,))
     if flat.shape[0] > _UNROLL:
