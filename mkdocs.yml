@@ -88,8 +88,10 @@ nav:
   - API reference:
       - reference/index.md
       - infomarl.plumes: reference/plumes.md
+      - infomarl.plumes.otto: reference/plumes.otto.md
       - infomarl.plumes.scenarios: reference/plumes.scenarios.md
       - infomarl.inference: reference/inference.md
+      - infomarl.inference.belief: reference/inference.belief.md
       - infomarl.inference.particle_filter: reference/inference.particle_filter.md
       - infomarl.inference.mcmc: reference/inference.mcmc.md
       - infomarl.inference.information: reference/inference.information.md
