@@ -98,6 +98,7 @@ nav:
       - infomarl.inference.grid: reference/inference.grid.md
       - infomarl.envs: reference/envs.md
       - infomarl.envs.plume_search: reference/envs.plume_search.md
+      - infomarl.envs.hybrid: reference/envs.hybrid.md
       - infomarl.policies: reference/policies.md
       - infomarl.policies.heuristics: reference/policies.heuristics.md
       - infomarl.policies.hybrid: reference/policies.hybrid.md

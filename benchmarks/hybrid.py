@@ -81,6 +81,7 @@ def ranking(result: dict, reward) -> dict:
 def paper_schedule_ranking(task_name: str, tuned: dict) -> dict:
     """The same held-out rules scored by the paper's reward (objective at the task's
     prices): does its return rank them as the objective does?"""
+    from infomarl.envs.hybrid import HybridRewardConfig
     from infomarl.experiments.hybrid import (
         FIXED_POLICIES,
         _tuned_rules,
@@ -89,7 +90,6 @@ def paper_schedule_ranking(task_name: str, tuned: dict) -> dict:
         release_sources,
         run_episodes,
     )
-    from infomarl.policies.hybrid import HybridRewardConfig
 
     task = get_task(task_name)
     paper = task.replace(reward={**task.reward, **{

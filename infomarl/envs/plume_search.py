@@ -20,8 +20,9 @@ from infomarl.plumes.source import Scenario, SourceParams
 from infomarl.tree import take
 from infomarl.types import Array, PRNGKey
 
-__all__ = ["PlumeSearch", "PlumeSearchState", "AgentView", "MOVES", "COMMUNICATION_MODES",
-           "ACTION_MODES", "START_MODES", "FLOATS_PER_ANNOUNCEMENT"]
+__all__ = ["PlumeSearch", "PlumeSearchState", "AgentView", "Plan", "check_plan", "MOVES",
+           "COMMUNICATION_MODES", "ACTION_MODES", "START_MODES", "FLOATS_PER_ANNOUNCEMENT",
+           "posterior_entropy"]
 
 COMMUNICATION_MODES = ("full", "range", "none")
 ACTION_MODES = ("discrete", "continuous")
@@ -135,6 +136,53 @@ class AgentView(NamedTuple):
         per-agent planner ``act(key, view_i)`` runs for the team as
         ``jax.vmap(act, in_axes=(0, AgentView.in_axes()))(keys, views)``."""
         return AgentView(0, 0, 0, 0, 0, 0, 0, 0, None, None)
+
+
+class Plan(NamedTuple):
+    """A team's decision for one step.
+
+    Attributes:
+        actions: ``[A]`` int32 move indices into :data:`~infomarl.envs.MOVES`.
+        targets: ``[A, 2]`` targets (m) the agents announce, or ``None`` (no messages).
+    """
+
+    actions: Array
+    targets: Array | None = None
+
+
+def check_plan(plan, num_agents: int, name: str = "planner") -> Plan:
+    """Check a planner's output (shapes and dtypes are static, so this works under ``jit``).
+
+    Raises:
+        TypeError: not a :class:`Plan`/array, or actions that are not integers.
+        ValueError: actions not ``[A]`` or targets not ``[A, 2]``.
+    """
+    if not isinstance(plan, Plan):
+        if not hasattr(plan, "shape"):
+            raise TypeError(f"{name} must return a Plan or an [A] int array, got "
+                            f"{type(plan).__name__}")
+        plan = Plan(plan)
+    actions = jnp.asarray(plan.actions)
+    if not jnp.issubdtype(actions.dtype, jnp.integer):
+        raise TypeError(f"{name} returned actions of dtype {actions.dtype}; moves are integer "
+                        "indices into MOVES")
+    if actions.shape != (num_agents,):
+        raise ValueError(f"{name} returned actions of shape {actions.shape}; expected "
+                         f"({num_agents},), one move per agent")
+    targets = plan.targets
+    if targets is not None and jnp.shape(targets) != (num_agents, 2):
+        raise ValueError(f"{name} returned targets of shape {jnp.shape(targets)}; expected "
+                         f"({num_agents}, 2)")
+    return Plan(actions.astype(jnp.int32), targets)
+
+
+def posterior_entropy(cov: Array) -> Array:
+    """The Gaussian entropy (nats) of belief covariances ``cov[..., 3, 3]`` (m, m, log
+    rate), ``0.5 log det(2 pi e (cov + 1e-9 I))``: the agents' confidence as the envs observe
+    it. Unlike :func:`~infomarl.inference.information.gaussian_entropy` (validated, by
+    Cholesky) it stays finite for a collapsed or rank-deficient particle cloud, which an
+    observation must survive; traceable."""
+    return 0.5 * jnp.linalg.slogdet(2 * jnp.pi * jnp.e * (cov + 1e-9 * jnp.eye(3)))[1]
 
 
 class PlumeSearch(MultiAgentEnv):
@@ -389,8 +437,8 @@ class PlumeSearch(MultiAgentEnv):
             state: the current state.
             actions: dict of moves (see ``action_space``).
             targets: optional ``[A, 2]`` targets (m) the agents announce this step (a
-                planner's coordination messages, e.g. from :class:`~infomarl.policies.
-                heuristics.Plan`); ``None``: nobody announces.
+                planner's coordination messages, e.g. a :class:`Plan`'s); ``None``: nobody
+                announces.
             transmit: optional ``[A]`` bool, which agents transmit this step (measurements
                 and announcements); default all. A non-transmitting agent still senses and
                 receives.
@@ -504,8 +552,7 @@ class PlumeSearch(MultiAgentEnv):
         iu = jnp.triu_indices(3)
         tri = covs[:, iu[0], iu[1]]
         ess = jax.vmap(lambda b: b.ess())(beliefs) / self.num_particles
-        jitter = 1e-9 * jnp.eye(3)
-        entropy = 0.5 * jnp.linalg.slogdet(2 * jnp.pi * jnp.e * (covs + jitter))[1]
+        entropy = posterior_entropy(covs)
         out = {}
         for i, agent in enumerate(self.agents):
             others = jnp.delete(view.teammate_position[i], i, axis=0,

@@ -9,7 +9,7 @@ benchmark (``benchmarks/hybrid.py``) calls :func:`headroom`.
 
 Every evaluation runs its episodes batched (``jax.vmap`` over rules and releases: the agents'
 filters of all episodes step as one team) and charges the objective of the task's reward
-prices (:meth:`~infomarl.policies.hybrid.HybridRewardConfig.objective`): the team mean of
+prices (:meth:`~infomarl.envs.hybrid.HybridRewardConfig.objective`): the team mean of
 ``error * final error + energy * E + exposure * X + loss * lost`` per agent.
 """
 
@@ -29,19 +29,22 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from infomarl.experiments.localize import make_env as make_plume_env
-from infomarl.experiments.localize import sample_release
-from infomarl.plumes.scenarios import SCENARIOS, get_scenario
-from infomarl.policies.hybrid import (
+from infomarl.envs.hybrid import (
     COMMUNICATE,
     DECISIONS,
     FOLLOW,
     HOLD,
     QUIET,
-    ConstantRule,
-    DecisionRule,
     HybridPlumeSearch,
     HybridRewardConfig,
+)
+from infomarl.experiments.localize import make_env as make_plume_env
+from infomarl.experiments.localize import sample_release
+from infomarl.plumes.scenarios import SCENARIOS, get_scenario
+from infomarl.policies.heuristics import info_gain_motion
+from infomarl.policies.hybrid import (
+    ConstantRule,
+    DecisionRule,
     RandomRule,
     ThresholdRule,
     stack_rules,
@@ -75,9 +78,9 @@ class HybridTask:
         communication: the radio's reach (``"range"``: the scenario's ``comm_range``;
             ``"full"``: every teammate); only ``COMMUNICATE`` transmits.
         detection_rate: probability rate per exposure unit at which an agent is revealed and
-            lost (see :class:`~infomarl.policies.hybrid.HybridPlumeSearch`).
+            lost (see :class:`~infomarl.envs.hybrid.HybridPlumeSearch`).
         energy_budget: energy each agent carries (``None``: unlimited).
-        reward: :class:`~infomarl.policies.hybrid.HybridRewardConfig` fields.
+        reward: :class:`~infomarl.envs.hybrid.HybridRewardConfig` fields.
         name: the registry name (informational).
     """
 
@@ -130,7 +133,7 @@ class HybridTask:
 
     @property
     def reward_config(self) -> HybridRewardConfig:
-        """The task's :class:`~infomarl.policies.hybrid.HybridRewardConfig`."""
+        """The task's :class:`~infomarl.envs.hybrid.HybridRewardConfig`."""
         return HybridRewardConfig(**self.reward)
 
     def replace(self, **changes) -> HybridTask:
@@ -185,7 +188,7 @@ def make_hybrid_env(task: HybridTask | str = "paper", scenario: str | None = Non
     named = get_scenario(scenario or task.scenario)
     base = make_plume_env(named, task.num_agents, task.max_steps,
                           num_particles=task.num_particles, communication=task.communication)
-    return HybridPlumeSearch(base, macro_steps=task.macro_steps,
+    return HybridPlumeSearch(base, info_gain_motion(), macro_steps=task.macro_steps,
                              reward=task.reward_config, detection_rate=task.detection_rate,
                              energy_budget=task.energy_budget)
 
@@ -486,7 +489,7 @@ def episode_metrics(out: dict, reward: HybridRewardConfig) -> dict:
     the end), ``steps_to_localize`` (first low-level step with team-mean error < 5 m, NaN if
     never), ``energy``, ``exposure``, ``messages``, ``lost`` (team sums), ``cost`` (energy +
     exposure + the loss price times the agents lost, team sum), ``objective`` (team mean of
-    :meth:`~infomarl.policies.hybrid.HybridRewardConfig.objective`: lower is better),
+    :meth:`~infomarl.envs.hybrid.HybridRewardConfig.objective`: lower is better),
     ``return`` (the learner's objective: the team reward, the mean over agents, summed over
     the decisions, undiscounted), and the share of each decision."""
     err = np.asarray(out["error"]).mean(axis=-1)  # [..., T]

@@ -10,7 +10,6 @@ from infomarl.policies.heuristics import (
     planner,
     random_motion,
 )
-from infomarl.policies.hybrid import HybridPlumeSearch, HybridRewardConfig
 from infomarl.policies.seeking import (
     SeekingHeuristic,
     greedy,
@@ -29,8 +28,22 @@ from infomarl.policies.vm3ac import (
     shared_latent,
 )
 
-__all__ = ["Heuristic", "Plan", "planner", "per_agent", "HybridPlumeSearch",
-           "HybridRewardConfig", "info_gain_motion", "cost_weight_motion", "random_motion",
+__all__ = ["Heuristic", "Plan", "planner", "per_agent", "info_gain_motion", "cost_weight_motion",
+           "random_motion",
            "VM3ACConfig", "masac_config", "make_train", "make_trainer", "act", "shared_latent",
            "evaluate", "SeekingHeuristic", "infotaxis", "space_aware_infotaxis", "greedy",
            "mean_distance", "random_walk"]
+
+
+def __getattr__(name: str):
+    if name in ("HybridPlumeSearch", "HybridRewardConfig"):
+        import warnings
+
+        from infomarl.policies import hybrid
+
+        warnings.warn(f"infomarl.policies.{name} moved to infomarl.envs.{name} (the env); "
+                      "the old name goes in the next release", DeprecationWarning, stacklevel=2)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return getattr(hybrid, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from infomarl.envs.plume_search import MOVES, AgentView
+from infomarl.envs.plume_search import MOVES, AgentView, Plan, check_plan
 from infomarl.inference.information import expected_information_gain
 
 # The source-seeking heuristics (infotaxis on SourceSeeking) live in policies.seeking.
@@ -49,18 +49,6 @@ __all__ = ["Plan", "Heuristic", "planner", "per_agent", "check_plan", "info_gain
            "cost_weight_motion", "random_motion", "team_actions_dict", "null_position",
            "SeekingHeuristic", "infotaxis", "space_aware_infotaxis", "greedy", "mean_distance",
            "random_walk"]
-
-
-class Plan(NamedTuple):
-    """A team's decision for one step.
-
-    Attributes:
-        actions: ``[A]`` int32 move indices into :data:`~infomarl.envs.MOVES`.
-        targets: ``[A, 2]`` targets (m) the agents announce, or ``None`` (no messages).
-    """
-
-    actions: Array
-    targets: Array | None = None
 
 
 class Heuristic(NamedTuple):
@@ -98,32 +86,6 @@ def per_agent(name: str, act_one: Callable[[PRNGKey, AgentView], Array]) -> Heur
         return jax.vmap(act_one, in_axes=(0, AgentView.in_axes()))(keys, views)
 
     return planner(name, act)
-
-
-def check_plan(plan, num_agents: int, name: str = "planner") -> Plan:
-    """Check a planner's output (shapes and dtypes are static, so this works under ``jit``).
-
-    Raises:
-        TypeError: not a :class:`Plan`/array, or actions that are not integers.
-        ValueError: actions not ``[A]`` or targets not ``[A, 2]``.
-    """
-    if not isinstance(plan, Plan):
-        if not hasattr(plan, "shape"):
-            raise TypeError(f"{name} must return a Plan or an [A] int array, got "
-                            f"{type(plan).__name__}")
-        plan = Plan(plan)
-    actions = jnp.asarray(plan.actions)
-    if not jnp.issubdtype(actions.dtype, jnp.integer):
-        raise TypeError(f"{name} returned actions of dtype {actions.dtype}; moves are integer "
-                        "indices into MOVES")
-    if actions.shape != (num_agents,):
-        raise ValueError(f"{name} returned actions of shape {actions.shape}; expected "
-                         f"({num_agents},), one move per agent")
-    targets = plan.targets
-    if targets is not None and jnp.shape(targets) != (num_agents, 2):
-        raise ValueError(f"{name} returned targets of shape {jnp.shape(targets)}; expected "
-                         f"({num_agents}, 2)")
-    return Plan(actions.astype(jnp.int32), targets)
 
 
 def _move_lengths(views: AgentView) -> Array:

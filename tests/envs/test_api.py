@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from infomarl.envs import MatrixGame, PlumeSearch, SourceSeeking
+from infomarl.envs.hybrid import HybridPlumeSearch
 from infomarl.inference.grid import HitModel
 from infomarl.plumes.scenarios import default_scenario
 from infomarl.policies.heuristics import cost_weight_motion
-from infomarl.policies.hybrid import HybridPlumeSearch
 
 
 def _jaxmarl_mpe():
