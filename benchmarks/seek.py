@@ -65,7 +65,7 @@ def _floor(env, policy, slots):
 
             def one(k, st):
                 k_act, k_env = jax.random.split(k)
-                a = policy.act(k_act, env, env.agent_views(st))
+                a = policy.act(k_act, env.agent_views(st))
                 return env.step_env(k_env, st, {n: a[i] for i, n in enumerate(env.agents)})[1]
 
             return jax.vmap(one)(keys, s), None

@@ -101,7 +101,7 @@ def _matrix(name: str) -> dict:
             pol = jax.tree.map(lambda x, g=g, s=s: x[g, s], state.params.policy)
             crit = jax.tree.map(lambda x, g=g, s=s: x[g, s], state.params.critics)
             for mode, key_name in ((None, "optimal_z0"), ("best", "optimal_zstar")):
-                a = vm3ac.act(pol, obs, mode)
+                a = vm3ac.act(None, pol, obs, mode)
                 res[key_name] += int(pay[int(a[0]), int(a[1])] >= best_value)
             zs, lw = vm3ac.mixture_latents(jax.random.key(s), pol.zero_latent(), pol.latent,
                                            pol.z_size, 64)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,6 +15,7 @@ __all__ = [
     "check_positive",
     "check_shape_last",
     "check_positive_int",
+    "check_out_dir",
 ]
 
 
@@ -64,9 +67,27 @@ def check_shape_last(name: str, x, size: int) -> None:
 
 
 def check_positive_int(name: str, n) -> int:
-    """Return ``n`` as a Python int, raising unless it is an integer > 0."""
+    """Return ``n`` as a Python int: the one positive-integer check of the library.
+
+    Raises:
+        TypeError: ``n`` is not an integer (a bool or a float included).
+        ValueError: ``n <= 0``.
+    """
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
         raise TypeError(f"`{name}` must be a positive integer, got {n!r}")
     if n <= 0:
         raise ValueError(f"`{name}` must be a positive integer, got {n}")
     return int(n)
+
+
+def check_out_dir(name: str, out, *, create: bool = False) -> Path:
+    """``out`` as a ``Path`` to an output folder, raising ``ValueError`` naming ``name`` when it
+    is an existing file (a run never overwrites a file with a folder). With ``create``, the
+    folder (and its parents) is made."""
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"`{name}` {str(path)!r} is an existing file, not a directory; "
+                         "refusing to overwrite it")
+    if create:
+        path.mkdir(parents=True, exist_ok=True)
+    return path

@@ -51,19 +51,40 @@ class SeekingState(NamedTuple):
 
 
 class SeekingView(NamedTuple):
-    """What a planner may see (leading agent axis ``A``).
+    """What a planner may see (leading agent axis ``A``), built by
+    :meth:`SourceSeeking.agent_views`.
+
+    Nothing in it derives from the hidden source: each agent's own belief, cell and time, the
+    communication graph, and the hit model, the team's common knowledge (the physics and the
+    grid, as in OTTO: the planner computes with the model it searches under).
 
     Attributes:
         belief: each agent's own ``GridBelief``.
         position: each agent's cell, int32 ``[A, d]``.
         adjacency: ``[A, A]`` bool, who hears whom (announced targets travel on it too).
         step: ``[A]`` moves made so far.
+        model: the :class:`HitModel` (no agent axis). Built inside a jitted function from an
+            env that is closed over, its tables are constants, which lets a lone agent's
+            scores use precomputed matrices; passed as a traced argument, the planners use the
+            general scores (the same values).
     """
 
     belief: GridBelief
     position: Array
     adjacency: Array
     step: Array
+    model: HitModel | None = None
+
+    @property
+    def num_agents(self) -> int:
+        """``A``."""
+        return self.position.shape[0]
+
+    @staticmethod
+    def in_axes() -> SeekingView:
+        """``vmap`` axes of a view: 0 for every per-agent field, ``None`` for the graph and
+        the model."""
+        return SeekingView(0, 0, None, 0, None)
 
 
 class SourceSeeking(MultiAgentEnv):
@@ -219,9 +240,9 @@ class SourceSeeking(MultiAgentEnv):
         return jnp.where(inside, nxt, positions)
 
     def agent_views(self, state: SeekingState) -> SeekingView:
-        """What the planners see: own beliefs, cells, the graph, the time."""
+        """What the planners see: own beliefs, cells, the graph, the time and the model."""
         return SeekingView(state.beliefs, state.positions, self.adjacency,
-                           jnp.broadcast_to(state.step, (self.num_agents,)))
+                           jnp.broadcast_to(state.step, (self.num_agents,)), self.model)
 
     def _obs(self, state: SeekingState) -> dict[str, Array]:
         scale = 1.0 / max(self.model.grid_size - 1, 1)

@@ -5,13 +5,13 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from infomarl._validation import check_out_dir, check_positive_int
 from infomarl.inference import particle_filter
 from infomarl.plumes import SourceParams
 from infomarl.plumes.scenarios import default_scenario
@@ -21,15 +21,20 @@ __all__ = ["DemoConfig", "default_scenario", "lawnmower", "run_demo"]
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Settings of ``infomarl demo``.
+    """Settings of ``infomarl demo``, validated on construction.
 
     Attributes:
         seed: PRNG seed of the measurement noise and the filter.
         num_particles: particles of the filter.
         num_steps: measurements along the sweep.
-        source: true source ``(x m, y m, log_rate)``.
-        out: output folder (PNG and JSON).
+        source: true source ``(x m, y m, log_rate)``, inside the scenario's domain.
+        out: output folder (PNG and JSON; must not be an existing file).
         progress: show a progress bar.
+
+    Raises:
+        ValueError: a count that is not positive, a source outside the domain or not three
+            finite numbers, or ``out`` an existing file.
+        TypeError: a count that is not an integer.
     """
 
     seed: int = 0
@@ -38,6 +43,20 @@ class DemoConfig:
     source: tuple[float, float, float] = (30.0, 55.0, 0.5)
     out: str = "results"
     progress: bool = True
+
+    def __post_init__(self):
+        check_positive_int("num_particles", self.num_particles)
+        check_positive_int("num_steps", self.num_steps)
+        source = tuple(float(v) for v in self.source)
+        if len(source) != 3 or not np.all(np.isfinite(source)):
+            raise ValueError(f"`source` must be three finite numbers (x m, y m, log_rate), got "
+                             f"{self.source!r}")
+        object.__setattr__(self, "source", source)
+        (x_lo, x_hi), (y_lo, y_hi) = np.asarray(default_scenario().prior.bounds, float)
+        if not (x_lo < source[0] < x_hi and y_lo < source[1] < y_hi):
+            raise ValueError(f"`source` X Y = ({source[0]:g}, {source[1]:g}) must lie inside the "
+                             f"domain [{x_lo:g}, {x_hi:g}] m x [{y_lo:g}, {y_hi:g}] m")
+        check_out_dir("out", self.out)
 
 
 def lawnmower(num_steps: int, bounds=((0.0, 100.0), (0.0, 100.0)),
@@ -87,7 +106,7 @@ def run_demo(config: DemoConfig = DemoConfig()) -> dict:
 
     belief = state.belief
     mean, sd = np.asarray(belief.mean()), np.asarray(belief.std())
-    out = Path(config.out)
+    out = check_out_dir("out", config.out, create=True)
     gx, gy = np.meshgrid(np.linspace(0, 100, 201), np.linspace(0, 100, 201))
     field = np.asarray(scenario.mean(truth, jnp.stack([gx, gy], -1)))
     png = plot_filter_run(
@@ -110,6 +129,5 @@ def run_demo(config: DemoConfig = DemoConfig()) -> dict:
         "seconds": elapsed,
         "figure": str(png),
     }
-    out.mkdir(parents=True, exist_ok=True)
     (out / "demo.json").write_text(json.dumps(summary, indent=2))
     return summary

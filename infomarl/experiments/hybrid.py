@@ -414,7 +414,7 @@ class LearnedPolicy(DecisionRule):
     def __call__(self, key, obs):
         from infomarl.policies import vm3ac
 
-        return vm3ac.act(self.policy, obs, self.z).astype(jnp.int32)
+        return vm3ac.act(None, self.policy, obs, self.z).astype(jnp.int32)
 
 
 def learned_policy(policy, z="zero") -> LearnedPolicy:

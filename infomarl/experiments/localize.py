@@ -5,23 +5,22 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from infomarl.envs.plume_search import PlumeSearch
+from infomarl._validation import check_out_dir, check_positive_int
+from infomarl.envs.plume_search import COMMUNICATION_MODES, PlumeSearch
+from infomarl.experiments._common import plan_and_step
 from infomarl.plumes.scenarios import SCENARIOS, NamedScenario, get_scenario
 from infomarl.plumes.source import SourceParams
 from infomarl.policies.heuristics import (
     Heuristic,
-    check_plan,
     cost_weight_motion,
     info_gain_motion,
     random_motion,
-    team_actions_dict,
 )
 from infomarl.tree import take
 
@@ -46,12 +45,13 @@ def make_policy(name: str) -> Heuristic:
 
 @dataclass(frozen=True)
 class LocalizeConfig:
-    """Settings of ``infomarl localize``.
+    """Settings of ``infomarl localize``, validated on construction.
 
     Attributes:
         num_agents: agents in the team.
         num_steps: steps per run (exactly this many are run).
-        policies: which policies to run (subset of :data:`POLICIES`).
+        policies: which policies to run: names of :data:`POLICIES`, or one name, or
+            ``"all"`` (stored as the tuple of names).
         seed: seed of the release, the agents' filters and the policies.
         num_particles: particles per agent.
         communication: ``"full"``, ``"range"`` or ``"none"``.
@@ -60,6 +60,11 @@ class LocalizeConfig:
         out: output folder (must not be an existing file).
         progress: show a progress bar.
         chunk: steps per jitted call (the progress bar's granularity).
+
+    Raises:
+        ValueError: a count that is not positive, an unknown policy, communication mode or
+            scenario, a loss probability outside ``[0, 1]``, or ``out`` an existing file.
+        TypeError: a count that is not an integer.
     """
 
     num_agents: int = 5
@@ -74,13 +79,30 @@ class LocalizeConfig:
     progress: bool = True
     chunk: int = 25
 
-
-def _check_out(out) -> Path:
-    path = Path(out)
-    if path.exists() and not path.is_dir():
-        raise ValueError(f"`out` {str(path)!r} exists and is not a directory; refusing to "
-                         "overwrite it")
-    return path
+    def __post_init__(self):
+        for name in ("num_agents", "num_steps", "num_particles", "chunk"):
+            check_positive_int(name, getattr(self, name))
+        policies = self.policies
+        if isinstance(policies, str):
+            policies = POLICIES if policies == "all" else (policies,)
+        policies = tuple(policies)
+        if not policies:
+            raise ValueError("`policies` must name at least one policy")
+        for name in policies:
+            if name not in POLICIES:
+                raise ValueError(f"`policies`: unknown policy {name!r}; choose from {POLICIES} "
+                                 "or 'all'")
+        object.__setattr__(self, "policies", policies)
+        if self.communication not in COMMUNICATION_MODES:
+            raise ValueError(f"`communication` must be one of {COMMUNICATION_MODES}, got "
+                             f"{self.communication!r}")
+        if self.scenario not in SCENARIOS:
+            raise ValueError(f"`scenario` must be one of {tuple(SCENARIOS)}, got "
+                             f"{self.scenario!r}")
+        if not 0.0 <= self.message_loss <= 1.0:
+            raise ValueError(f"`message_loss` must be a probability in [0, 1], got "
+                             f"{self.message_loss!r}")
+        check_out_dir("out", self.out)
 
 
 def make_env(named: NamedScenario | str, num_agents: int, num_steps: int, *,
@@ -102,16 +124,12 @@ def make_advance(env: PlumeSearch, policy: Heuristic, chunk: int):
     which delivers them over the graph and counts them as messages. Build it once per
     (env, policy) and reuse it across seeds: it compiles on the first call.
     """
+    chunk = check_positive_int("chunk", chunk)
 
     @jax.jit
     def advance(key, state, num_valid):
         def one(state, k):
-            key_act, key_step = jax.random.split(k)
-            plan = check_plan(policy.plan(key_act, env.agent_views(state)), env.num_agents,
-                              f"policy {policy.name!r}")
-            _, state, _, _, info = env.step_env(key_step, state,
-                                                team_actions_dict(env, plan.actions),
-                                                targets=plan.targets)
+            _, state, _, _, info = plan_and_step(env, policy, k, state, announce=True)
             return state, (state.positions, state.last_measurement, info["information_gain"],
                            info["estimate_error"], info["distance"], info["messages"],
                            info["above_background"])
@@ -244,11 +262,6 @@ def run_localize(config: LocalizeConfig = LocalizeConfig()) -> dict:
     """
     from infomarl.plotting import plot_localization
 
-    out = _check_out(config.out)
-    for p in config.policies:
-        make_policy(p)
-    if config.scenario not in SCENARIOS:
-        raise ValueError(f"unknown scenario {config.scenario!r}; choose from {tuple(SCENARIOS)}")
     named = get_scenario(config.scenario)
     scenario = named.scenario
     env = make_env(named, config.num_agents, config.num_steps,
@@ -276,7 +289,7 @@ def run_localize(config: LocalizeConfig = LocalizeConfig()) -> dict:
             / max(rnd["cumulative_information_gain_nats"], 1e-12))
         summary["posterior_volume_ratio_random_over_info"] = float(np.exp(
             rnd["final_entropy_nats"] - info["final_entropy_nats"]))
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_out_dir("out", config.out, create=True)
     first = config.policies[0]
     final = runs[first]["state"]
     belief = take(final.filters.belief, 0)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -14,8 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from infomarl._validation import check_positive_int
+from infomarl._validation import check_out_dir, check_positive_int
 from infomarl.envs.source_seeking import SeekingState, SourceSeeking
+from infomarl.experiments._common import binomial_se, bootstrap_se, mean_and_se, plan_and_step
 from infomarl.inference.grid import HitModel
 from infomarl.policies.seeking import (
     SEEKING_POLICIES,
@@ -79,10 +79,8 @@ def make_advance(env: SourceSeeking, policy: SeekingHeuristic, chunk: int):
 
     def step_slot(key, episode, state: SeekingState):
         k = jax.random.fold_in(_episode_key(key, episode), state.step + 1)
-        k_act, k_env = jax.random.split(k)
-        actions = policy.act(k_act, env, env.agent_views(state))
-        act_dict = {a: actions[i] for i, a in enumerate(env.agents)}
-        _, new, _, dones, info = env.step_env(k_env, state, act_dict)
+        # The env counts the announced cells itself (announcement_messages).
+        _, new, _, dones, info = plan_and_step(env, policy, k, state, announce=False)
         return new, dones["__all__"], info
 
     def reset_slot(key, episode):
@@ -192,34 +190,31 @@ def run_episodes(key: PRNGKey, env: SourceSeeking, policy: SeekingHeuristic,
                           wall)
 
 
-def _bootstrap_se(x: np.ndarray, stat, num: int = 400, seed: int = 0) -> float:
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, x.size, (num, x.size))
-    return float(np.std([stat(x[i]) for i in idx], ddof=1))
-
-
 def summarize(results: EpisodeResults, max_steps: int) -> dict:
     """Arrival-time statistics with standard errors.
 
     ``mean`` / ``median`` / ``p95`` are over the episodes that found the source (moves);
     the mean's standard error is ``std / sqrt(n)``, the median's and 95th percentile's are
-    bootstrap estimates (400 resamples); ``failure_rate`` (not found within ``max_steps``)
-    has the binomial ``sqrt(f (1 - f) / n)``.
+    bootstrap estimates (400 resamples); with a single arrival they are ``inf`` (no spread
+    to estimate them from). ``failure_rate`` (not found within ``max_steps``) has the
+    binomial ``sqrt(f (1 - f) / n)``.
     """
     t = results.arrival[results.found].astype(np.float64)
     n_all = results.arrival.size
     fail = 1.0 - t.size / n_all
     out = {"episodes": int(n_all), "found": int(t.size), "max_steps": int(max_steps),
-           "failure_rate": fail, "failure_rate_se": math.sqrt(fail * (1 - fail) / n_all)}
+           "failure_rate": fail, "failure_rate_se": binomial_se(fail, n_all)}
     if t.size:
+        spread = t.size > 1
+        mean, mean_se = mean_and_se(t)
         out.update(
-            mean=float(t.mean()),
-            mean_se=float(t.std(ddof=1) / math.sqrt(t.size)) if t.size > 1 else float("inf"),
-            std=float(t.std(ddof=1)) if t.size > 1 else float("nan"),
+            mean=mean,
+            mean_se=mean_se if spread else float("inf"),
+            std=float(t.std(ddof=1)) if spread else float("nan"),
             median=float(np.median(t)),
-            median_se=_bootstrap_se(t, np.median) if t.size > 1 else float("inf"),
+            median_se=bootstrap_se(t, np.median) if spread else float("inf"),
             p95=float(np.percentile(t, 95)),
-            p95_se=_bootstrap_se(t, lambda v: np.percentile(v, 95)) if t.size > 1
+            p95_se=bootstrap_se(t, lambda v: np.percentile(v, 95)) if spread
             else float("inf"))
     out["messages_per_episode"] = float(results.messages.mean())
     return out
@@ -233,7 +228,8 @@ class SeekConfig:
         dims: space dimensions (1-3).
         lambda_over_dx: plume length scale in cells (>= 1).
         r_dt: source rate times the time step (> 0).
-        policies: heuristics to run (subset of ``SEEKING_POLICIES``).
+        policies: heuristics to run: names of ``SEEKING_POLICIES`` (a tuple, or one string
+            of comma-separated names, or ``"all"``; stored as the tuple of names).
         episodes: episodes per policy.
         num_agents: agents in the team (sharing hits over a complete graph).
         max_steps: step cap (episodes not found by then count as failures).
@@ -258,17 +254,21 @@ class SeekConfig:
     progress: bool = True
 
     def __post_init__(self):
-        for p in self.policies:
+        policies = self.policies
+        if isinstance(policies, str):
+            policies = (SEEKING_POLICIES if policies == "all"
+                        else tuple(p.strip() for p in policies.split(",")))
+        policies = tuple(policies)
+        for p in policies:
             if p not in SEEKING_POLICIES:
-                raise ValueError(f"unknown `policy` {p!r}; choose from {SEEKING_POLICIES} "
-                                 "or 'all'")
-        if not self.policies:
+                raise ValueError(f"`policies`: unknown policy {p!r}; choose from "
+                                 f"{SEEKING_POLICIES} or 'all'")
+        if not policies:
             raise ValueError("`policies` must name at least one policy")
+        object.__setattr__(self, "policies", policies)
         for name in ("episodes", "num_agents", "max_steps", "batch", "chunk"):
             check_positive_int(name, getattr(self, name))
-        path = Path(self.out)
-        if path.exists() and not path.is_dir():
-            raise ValueError(f"`out` {self.out!r} exists and is not a directory")
+        check_out_dir("out", self.out)
 
 
 def run_seek(config: SeekConfig) -> dict:
@@ -293,8 +293,7 @@ def run_seek(config: SeekConfig) -> dict:
         stats["announcements_per_step"] = announcement_messages(env.adjacency)
         summary["policies"][name] = stats
         arrivals[name] = res.arrival[res.found]
-    out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_out_dir("out", config.out, create=True)
     (out / "seek.json").write_text(json.dumps(summary, indent=2))
     _figure(arrivals, summary, out / "seek.png")
     return summary

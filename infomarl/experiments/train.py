@@ -24,9 +24,11 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from infomarl import __version__
+from infomarl._validation import check_out_dir, check_positive_int
 from infomarl.checkpoint import CheckpointError, load_checkpoint, read_header, save_checkpoint
 from infomarl.envs.matrix_game import GAMES, MatrixGame
 from infomarl.envs.spec import EnvSpec, env_spec
+from infomarl.experiments._common import mean_and_se, wilson_interval
 from infomarl.policies import vm3ac
 from infomarl.tree import take
 
@@ -176,10 +178,10 @@ def learner_config(algorithm: str, env_name: str, env, total_steps: int,
 
 @dataclass(frozen=True)
 class TrainRunConfig:
-    """Settings of ``infomarl train``.
+    """Settings of ``infomarl train``, validated on construction.
 
     Attributes:
-        algorithm: ``"vm3ac"`` or ``"masac"``.
+        algorithm: ``"vm3ac"``, ``"masac"`` or ``"maddpg"``.
         env: env name (see :func:`make_env`); env_kwargs: its constructor arguments.
         steps: environment transitions per seed.
         seeds: independent runs (vmapped for JAX envs, one after another for PettingZoo).
@@ -203,6 +205,20 @@ class TrainRunConfig:
     seed: int = 0
     progress: bool = True
 
+    def __post_init__(self):
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"unknown `algorithm` {self.algorithm!r}; choose from "
+                             f"{ALGORITHMS}")
+        if not isinstance(self.env, str):
+            raise TypeError(f"`env` must be a string, got {type(self.env).__name__}")
+        for name in ("env_kwargs", "learner"):
+            if not isinstance(getattr(self, name), dict):
+                raise TypeError(f"`{name}` must be a dict, got "
+                                f"{type(getattr(self, name)).__name__}")
+        for name in ("steps", "seeds", "checkpoint_every"):
+            check_positive_int(name, getattr(self, name))
+        check_out_dir("out", self.out)
+
 
 def checkpoint_paths(out) -> tuple[Path, Path]:
     """``(training state, policy)`` checkpoint prefixes of a run folder."""
@@ -210,22 +226,9 @@ def checkpoint_paths(out) -> tuple[Path, Path]:
     return out / "checkpoint", out / "policy"
 
 
-def _check_out(out) -> Path:
-    path = Path(out)
-    if path.exists() and not path.is_dir():
-        raise ValueError(f"`out` {str(path)!r} exists and is not a directory")
-    path.mkdir(parents=True, exist_ok=True)
-    return path
-
-
 def _jsonable(x):
     x = float(x)
     return None if not math.isfinite(x) else x
-
-
-def _positive_int(name, v):
-    if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-        raise ValueError(f"`{name}` must be a positive integer, got {v!r}")
 
 
 def train_env(env, config: vm3ac.VM3ACConfig, *, out, seeds: int = 1, seed: int = 0,
@@ -264,12 +267,12 @@ def train_env(env, config: vm3ac.VM3ACConfig, *, out, seeds: int = 1, seed: int 
     """
     from infomarl.plotting import plot_learning_curves
 
-    _positive_int("seeds", seeds)
-    _positive_int("checkpoint_every", checkpoint_every)
+    seeds = check_positive_int("seeds", seeds)
+    checkpoint_every = check_positive_int("checkpoint_every", checkpoint_every)
     algorithm = algorithm or config.algorithm
     env_name = env_name or type(env).__name__
     env_kwargs = dict(env_kwargs or {})
-    out = _check_out(out)
+    out = check_out_dir("out", out, create=True)
     trainer = vm3ac.make_trainer(config, env)
     spec = trainer.spec
     keys = jax.random.split(jax.random.key(seed), seeds)
@@ -381,11 +384,8 @@ def train_env(env, config: vm3ac.VM3ACConfig, *, out, seeds: int = 1, seed: int 
 
 def run_train(run: TrainRunConfig) -> dict:
     """Train ``run.seeds`` seeds on the env named ``run.env`` with its family's preset
-    (:func:`learner_config`); see :func:`train_env` for what is written and returned."""
-    _positive_int("seeds", run.seeds)
-    _positive_int("steps", run.steps)
-    _positive_int("checkpoint_every", run.checkpoint_every)
-    _check_out(run.out)
+    (:func:`learner_config`); see :func:`train_env` for what is written and returned.
+    ``run`` was validated when it was made."""
     env = make_env(run.env, run.env_kwargs)
     config = learner_config(run.algorithm, run.env, env, run.steps, run.learner)
     return train_env(env, config, out=run.out, seeds=run.seeds, seed=run.seed,
@@ -456,7 +456,12 @@ def evaluate_env(checkpoint, env, *, episodes: int = 100, mode: str = "zero", se
     Raises:
         CheckpointError: missing, corrupted or mismatched checkpoint (spaces that differ).
     """
-    _positive_int("episodes", episodes)
+    episodes = check_positive_int("episodes", episodes)
+    return _evaluate_env(checkpoint, env, episodes=episodes, mode=mode, seed=seed, out=out,
+                         env_name=env_name, env_kwargs=env_kwargs)
+
+
+def _evaluate_env(checkpoint, env, *, episodes, mode, seed, out, env_name, env_kwargs) -> dict:
     policy, config, header = load_policy(checkpoint)
     train_spec = EnvSpec.from_dict(header["spec"])
     spec = env_spec(env)
@@ -476,8 +481,8 @@ def evaluate_env(checkpoint, env, *, episodes: int = 100, mode: str = "zero", se
         returns.append(np.asarray(res.returns))
         wins.append(np.asarray(res.won))
     allr = np.concatenate(returns)
-    mean = float(allr.mean())
-    half = float(1.96 * allr.std(ddof=1) / math.sqrt(allr.size)) if allr.size > 1 else math.nan
+    mean, se = mean_and_se(allr)
+    half = 1.96 * se
     summary = {"env": env_name or type(env).__name__, "env_kwargs": dict(env_kwargs or {}),
                "checkpoint": str(_resolve_policy_checkpoint(checkpoint)) + ".json",
                "algorithm": header.get("algorithm"), "trained_on": header.get("env"),
@@ -487,14 +492,12 @@ def evaluate_env(checkpoint, env, *, episodes: int = 100, mode: str = "zero", se
                "per_seed_mean_return": [float(r.mean()) for r in returns]}
     if "win_rate" in (header.get("history") or [{}])[-1] or hasattr(env, "num_allies"):
         allw = np.concatenate(wins).astype(float)
-        p, n_ = float(allw.mean()), allw.size
-        z = 1.96
-        centre = (p + z * z / (2 * n_)) / (1 + z * z / n_)
-        spread = z * math.sqrt(p * (1 - p) / n_ + z * z / (4 * n_ * n_)) / (1 + z * z / n_)
-        summary.update({"win_rate": p, "win_rate_ci95": [centre - spread, centre + spread],
+        p = float(allw.mean())
+        summary.update({"win_rate": p, "win_rate_ci95": list(wilson_interval(p, allw.size)),
                         "per_seed_win_rate": [float(w.mean()) for w in wins]})
     if out is not None:
-        (_check_out(out) / "evaluation.json").write_text(json.dumps(summary, indent=1))
+        path = check_out_dir("out", out, create=True) / "evaluation.json"
+        path.write_text(json.dumps(summary, indent=1))
     return summary
 
 
@@ -502,9 +505,8 @@ def run_evaluate(checkpoint, env_name: str, *, episodes: int = 100, out="results
                  env_kwargs: dict | None = None, mode: str = "zero", seed: int = 0) -> dict:
     """Evaluate a trained policy (every seed of the checkpoint) on the env named
     ``env_name``; see :func:`evaluate_env`. Writes ``out/evaluation.json``."""
-    _positive_int("episodes", episodes)
-    _resolve = _resolve_policy_checkpoint(checkpoint)
-    read_header(_resolve)  # a clear error before the env is built
+    episodes = check_positive_int("episodes", episodes)
+    read_header(_resolve_policy_checkpoint(checkpoint))  # a clear error before the env is built
     env = make_env(env_name, env_kwargs)
-    return evaluate_env(checkpoint, env, episodes=episodes, mode=mode, seed=seed, out=out,
-                        env_name=env_name, env_kwargs=env_kwargs)
+    return _evaluate_env(checkpoint, env, episodes=episodes, mode=mode, seed=seed, out=out,
+                         env_name=env_name, env_kwargs=env_kwargs)

@@ -4,7 +4,8 @@ A planner sees the world only through :class:`~infomarl.envs.plume_search.AgentV
 each agent knows) and returns a :class:`Plan`: one move per agent (indices into
 :data:`infomarl.envs.MOVES`) and, optionally, the targets the agents announce to their
 teammates. A :class:`Heuristic` is ``(name, plan)``; ``heuristic.act(key, views)`` gives the
-moves alone. Everything is pure and jittable.
+moves alone. Everything is pure and jittable. The source-seeking heuristics
+(:mod:`infomarl.policies.seeking`) have the same shape on ``SourceSeeking``'s views.
 
 The information heuristic coordinates by messages: agents choose one after another, and agent
 ``i`` takes into account the look-ahead targets of the agents before it *that reached it* over
@@ -32,31 +33,41 @@ import numpy as np
 
 from infomarl.envs.plume_search import MOVES, AgentView
 from infomarl.inference.information import expected_information_gain
-
-# The source-seeking heuristics (infotaxis on SourceSeeking) live in policies.seeking.
-from infomarl.policies.seeking import (
-    SeekingHeuristic,
-    greedy,
-    infotaxis,
-    mean_distance,
-    random_walk,
-    space_aware_infotaxis,
-)
 from infomarl.tree import take
 from infomarl.types import Array, PRNGKey
 
 __all__ = ["Plan", "Heuristic", "planner", "per_agent", "check_plan", "info_gain_motion",
-           "cost_weight_motion", "random_motion", "team_actions_dict", "null_position",
-           "SeekingHeuristic", "infotaxis", "space_aware_infotaxis", "greedy", "mean_distance",
-           "random_walk"]
+           "cost_weight_motion", "random_motion", "team_actions_dict", "null_position"]
+
+# The source-seeking heuristics live in ``infomarl.policies.seeking``; importing them from
+# here still works for one release, with a DeprecationWarning.
+_MOVED_TO_SEEKING = ("SeekingHeuristic", "infotaxis", "space_aware_infotaxis", "greedy",
+                     "mean_distance", "random_walk")
+
+
+def __getattr__(name: str):
+    if name in _MOVED_TO_SEEKING:
+        import warnings
+
+        from infomarl.policies import seeking
+
+        warnings.warn(f"infomarl.policies.heuristics.{name} moved to "
+                      f"infomarl.policies.seeking.{name}; the old path goes in the next release",
+                      DeprecationWarning, stacklevel=2)
+        return getattr(seeking, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class Plan(NamedTuple):
-    """A team's decision for one step.
+    """A team's decision for one step: what every planner returns.
 
     Attributes:
-        actions: ``[A]`` int32 move indices into :data:`~infomarl.envs.MOVES`.
-        targets: ``[A, 2]`` targets (m) the agents announce, or ``None`` (no messages).
+        actions: ``[A]`` int32 move indices (into :data:`~infomarl.envs.MOVES` for
+            ``PlumeSearch``, into :func:`~infomarl.envs.source_seeking.grid_moves` for
+            ``SourceSeeking``).
+        targets: what the agents announce to their teammates, or ``None`` (no messages):
+            ``[A, 2]`` look-ahead points (m) in ``PlumeSearch``, ``[A, d]`` int32 cells in
+            ``SourceSeeking``.
     """
 
     actions: Array

@@ -1,8 +1,10 @@
 """Source-seeking heuristics on grid beliefs: infotaxis, space-aware infotaxis, greedy, random.
 
-Each heuristic is a :class:`SeekingHeuristic` whose ``act(key, env, views) -> actions[A]``
-(indices into :func:`infomarl.envs.source_seeking.grid_moves`) is pure and jittable and reads
-only the agents' views (:meth:`SourceSeeking.agent_views`). Teams decide sequentially: agent
+Each heuristic is a :class:`SeekingHeuristic`, the library's one planner shape:
+``plan(key, views) -> Plan`` (``act(key, views)`` the moves alone, indices into
+:func:`infomarl.envs.source_seeking.grid_moves`), pure and jittable, reading only the agents'
+views (:meth:`SourceSeeking.agent_views`, which carry the hit model). Teams decide
+sequentially: agent
 ``i`` scores its moves *jointly* with the cells its neighbours ``j < i`` (on the communication
 graph) announced this step, so two agents do not chase the same information; each
 announcement is one message (:func:`announcement_messages`). With one agent every heuristic
@@ -12,6 +14,7 @@ is OTTO's (Loisy & Eloy 2022), including its tie-break (the first best action).
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -23,6 +26,7 @@ from jax.scipy.special import xlogy
 from infomarl._validation import is_concrete
 from infomarl.envs.source_seeking import SeekingView, SourceSeeking, grid_moves
 from infomarl.inference.grid import GridBelief, HitModel
+from infomarl.policies.heuristics import Plan
 from infomarl.tree import take
 from infomarl.types import Array, PRNGKey
 
@@ -40,16 +44,44 @@ class SeekingHeuristic(NamedTuple):
 
     Attributes:
         name: short label.
-        act: ``act(key, env, views) -> [A]`` int32 move indices.
+        plan: ``plan(key, views) -> Plan``: ``actions`` ``[A]`` int32 move indices, and
+            ``targets`` ``[A, d]`` int32 the cells the agents announce.
     """
 
     name: str
-    act: Callable[[PRNGKey, SourceSeeking, SeekingView], Array]
+    plan: Callable[[PRNGKey, SeekingView], Plan]
+
+    def act(self, key: PRNGKey, *args) -> Array:
+        """``[A]`` int32 moves: ``act(key, views)``.
+
+        The earlier ``act(key, env, views)`` still works for one release (with a
+        ``DeprecationWarning``): the views now carry the model the env was needed for.
+        """
+        if len(args) == 2:
+            env, views = args
+            warnings.warn("SeekingHeuristic.act(key, env, views) is deprecated: call "
+                          "act(key, views) (the views carry the model); the old form goes in "
+                          "the next release", DeprecationWarning, stacklevel=2)
+            if not isinstance(env, SourceSeeking):
+                raise TypeError(f"seeking heuristics drive a SourceSeeking env, got "
+                                f"{type(env).__name__}")
+            views = views if views.model is not None else views._replace(model=env.model)
+        elif len(args) == 1:
+            (views,) = args
+        else:
+            raise TypeError(f"act(key, views) takes 2 arguments, got {1 + len(args)}")
+        return self.plan(key, views).actions
 
 
-def _check_env(env) -> None:
-    if not isinstance(env, SourceSeeking):
-        raise TypeError(f"seeking heuristics drive a SourceSeeking env, got {type(env).__name__}")
+def _check_views(views) -> HitModel:
+    """The model of a planner's views, raising unless they are :class:`SeekingView`."""
+    if not isinstance(views, SeekingView):
+        raise TypeError(f"seeking heuristics plan from SourceSeeking's views (SeekingView), "
+                        f"got {type(views).__name__}")
+    if views.model is None:
+        raise ValueError("these SeekingView lack the model: build them with "
+                         "SourceSeeking.agent_views")
+    return views.model
 
 
 def _first_best(score: Array, valid: Array) -> Array:
@@ -60,10 +92,10 @@ def _first_best(score: Array, valid: Array) -> Array:
     return jnp.argmax(valid & (s >= best - tol)).astype(jnp.int32)
 
 
-def _candidates(env: SourceSeeking, cell: Array) -> tuple[Array, Array]:
-    nxt = cell + jnp.asarray(grid_moves(env.dims))
-    valid = jnp.all((nxt >= 0) & (nxt < env.model.grid_size), -1)
-    return jnp.clip(nxt, 0, env.model.grid_size - 1), valid
+def _candidates(model: HitModel, cell: Array) -> tuple[Array, Array]:
+    nxt = cell + jnp.asarray(grid_moves(model.dims))
+    valid = jnp.all((nxt >= 0) & (nxt < model.grid_size), -1)
+    return jnp.clip(nxt, 0, model.grid_size - 1), valid
 
 
 def _joint_outcomes(belief: GridBelief, model: HitModel, cells: Array, mask: Array) -> Array:
@@ -216,36 +248,36 @@ def _space_aware_alone(belief: GridBelief, model: HitModel, cell: Array) -> Arra
 
 
 def _sequential(score_fn, higher_is_better: bool = True, alone_fn=None):
-    """A team ``act`` that picks agents' moves in order, each jointly with the announced.
+    """A team ``plan`` that picks agents' moves in order, each jointly with the announced.
 
     Agent 0 never has announcements to account for: with ``alone_fn`` it scores its moves
     with that single-agent fast path (the same values, computed from one table window).
     """
 
-    def act(key, env: SourceSeeking, views: SeekingView) -> Array:
-        _check_env(env)
-        a = env.num_agents
-        chosen = jnp.zeros((a, env.dims), jnp.int32)
+    def plan(key, views: SeekingView) -> Plan:
+        model = _check_views(views)
+        a = views.num_agents
+        chosen = jnp.zeros((a, model.dims), jnp.int32)
         actions = []
         for i in range(a):
             belief = take(views.belief, i)
-            cand, valid = _candidates(env, views.position[i])
+            cand, valid = _candidates(model, views.position[i])
             mask = (jnp.arange(a) < i) & views.adjacency[i]
             mask = mask.at[i].set(True)
 
             def one(c, belief=belief, mask=mask, i=i, chosen=chosen):
-                return score_fn(belief, env.model, chosen.at[i].set(c), mask)
+                return score_fn(belief, model, chosen.at[i].set(c), mask)
 
-            if i == 0 and alone_fn is not None and _lone_ok(env.model):
-                score = alone_fn(belief, env.model, views.position[i])
+            if i == 0 and alone_fn is not None and _lone_ok(model):
+                score = alone_fn(belief, model, views.position[i])
             else:
                 score = jax.vmap(one)(cand)
             best = _first_best(score if higher_is_better else -score, valid)
             actions.append(best)
             chosen = chosen.at[i].set(cand[best])
-        return jnp.stack(actions)
+        return Plan(jnp.stack(actions), chosen)
 
-    return act
+    return plan
 
 
 def infotaxis() -> SeekingHeuristic:
@@ -300,17 +332,17 @@ def mean_distance() -> SeekingHeuristic:
 def random_walk() -> SeekingHeuristic:
     """A uniformly random allowed move per agent."""
 
-    def act(key, env: SourceSeeking, views: SeekingView) -> Array:
-        _check_env(env)
-        keys = jax.random.split(key, env.num_agents)
+    def plan(key, views: SeekingView) -> Plan:
+        model = _check_views(views)
+        keys = jax.random.split(key, views.num_agents)
 
         def one(k, cell):
-            _, valid = _candidates(env, cell)
+            _, valid = _candidates(model, cell)
             return jax.random.categorical(k, jnp.where(valid, 0.0, -jnp.inf)).astype(jnp.int32)
 
-        return jax.vmap(one)(keys, views.position)
+        return Plan(jax.vmap(one)(keys, views.position))  # announces nothing
 
-    return SeekingHeuristic("random", act)
+    return SeekingHeuristic("random", plan)
 
 
 #: Policy names accepted by :func:`make_seeking_policy` (and ``infomarl seek --policy``).

@@ -313,10 +313,35 @@ def _resolve_latent(policy: Policy, z) -> Array:
     return z
 
 
-def act(params, obs, z=None, key: PRNGKey | None = None, *, mask=None) -> Array:
+def _is_key(x) -> bool:
+    """A PRNG key: a typed key array, or a raw ``uint32[2]`` one."""
+    dtype = getattr(x, "dtype", None)
+    if dtype is None:
+        return False
+    if jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
+        return True
+    return dtype == jnp.uint32 and getattr(x, "shape", None) == (2,)
+
+
+def _is_params(x) -> bool:
+    return isinstance(getattr(x, "policy", x), Policy)
+
+
+_LEGACY = object()
+
+
+def act(key: PRNGKey | None, params=None, obs=None, /, z=None, *, mask=None,
+        **legacy) -> Array:
     """Decentralized actions of all agents: agent ``i`` uses only ``obs^i`` and ``z``.
 
+    ``act(key, params, obs, z)``, the key first like every function of the library. The
+    earlier order ``act(params, obs, z=None, key=None)`` still works for one release, with a
+    ``DeprecationWarning`` (told apart by the first argument: a policy, not a key or
+    ``None``).
+
     Args:
+        key: a PRNG key to sample the actions, or ``None`` for the deterministic action
+            (argmax, or ``tanh`` of the Gaussian mean).
         params: a :class:`~infomarl.policies.vm3ac.train.Params` or a :class:`Policy`.
         obs: dict keyed by agent name (stacked in the policy's agent order; other keys such
             as ``world_state`` are ignored) or an array ``[N, obs_dim]`` in that order.
@@ -324,17 +349,33 @@ def act(params, obs, z=None, key: PRNGKey | None = None, *, mask=None) -> Array:
             ``"best"``: the critic-chosen ``z*`` stored with the policy; an int (categorical:
             the latent value); or an array ``[z_size]`` (use :func:`shared_latent` for the
             shared-seed mode).
-        key: ``None``: the deterministic action (argmax, or ``tanh`` of the Gaussian mean);
-            else a sample.
         mask: ``[N, n]`` bool available actions (discrete), or a dict of ``[n]`` per agent.
 
     Returns:
         env actions: int32 ``[N]`` (discrete) or float ``[N, d]`` in ``[low, high]``.
 
     Raises:
-        TypeError: ``params`` is neither.
+        TypeError: ``params`` is neither, or ``key`` is not a PRNG key.
         ValueError: wrong shapes, missing agents, ``z="best"`` without a chosen ``z*``.
     """
+    if _is_params(key):  # the earlier order: act(params, obs, z=None, key=None)
+        import warnings
+
+        warnings.warn("vm3ac.act(params, obs, z, key) is deprecated: call "
+                      "act(key, params, obs, z) (key=None for the deterministic action); the "
+                      "old order goes in the next release", DeprecationWarning, stacklevel=2)
+        old_key = legacy.pop("key", _LEGACY)
+        if obs is not None and z is not None and old_key is not _LEGACY:
+            raise TypeError("act() got the key both positionally and as key=")
+        if obs is not None:  # the latent came third
+            key, params, obs, z = (z if old_key is _LEGACY else old_key), key, params, obs
+        else:
+            key, params, obs = (None if old_key is _LEGACY else old_key), key, params
+    if legacy:
+        raise TypeError(f"act() got unexpected keyword arguments {sorted(legacy)}")
+    if key is not None and not _is_key(key):
+        raise TypeError(f"`key` must be a PRNG key (jax.random.key) or None, got "
+                        f"{type(key).__name__}")
     policy = getattr(params, "policy", params)
     if not isinstance(policy, Policy):
         raise TypeError(f"`params` must be Params or Policy, got {type(params).__name__}")
