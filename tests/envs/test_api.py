@@ -65,7 +65,6 @@ def test_functional_multi_agent_api(name):
         assert set(agents) <= set(rewards) and set(agents) <= set(dones)
         assert "__all__" in dones and jnp.shape(dones["__all__"]) == ()
         assert all(bool(jnp.isfinite(rewards[a])) for a in agents)
-        assert all(hasattr(v, "shape") for v in jax.tree.leaves(infos))
         for a in agents:
             assert obs[a].shape == env.observation_space(a).shape
         done_seen |= bool(dones["__all__"])

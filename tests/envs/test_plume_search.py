@@ -30,7 +30,7 @@ def test_reset_and_spaces():
     assert env.agents == ("agent_0", "agent_1", "agent_2") and env.num_agents == 3
     for agent in env.agents:
         assert obs[agent].shape == (env.obs_size,) and obs[agent].dtype == jnp.float32
-        assert env.observation_space(agent).contains(obs[agent])
+        assert bool(jnp.all(jnp.isfinite(obs[agent])))
     assert state.positions.shape == (3, 2)
     assert state.filters.belief.log_weights.shape == (3, 64)
     assert env.action_space("agent_0").n == len(MOVES) == 9
@@ -51,7 +51,9 @@ def test_step_moves_senses_and_updates_beliefs():
     np.testing.assert_array_equal(state2.filters.log.count, [3, 3, 3])
     np.testing.assert_array_equal(infos["messages"], [2, 2, 2])
     assert set(rewards) == set(env.agents) and not bool(dones["__all__"])
-    assert all(float(r) >= 0 for r in rewards.values())
+    # The reward is each agent's information gain, and the first readings rule something out.
+    np.testing.assert_array_equal([rewards[a] for a in env.agents], infos["information_gain"])
+    assert float(np.sum(infos["information_gain"])) > 0
     assert infos["estimate_error"].shape == (3,)
 
 

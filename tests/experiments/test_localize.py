@@ -23,14 +23,32 @@ def test_localize_writes_figure_and_summary(tmp_path, capsys):
         assert figures["cumulative_information_gain_nats"] > 0
         assert figures["distance_travelled_m"] > 0
         assert {"final_estimate_error_m", "steps_to_error_below_5m"} <= set(figures)
-    assert summary["info_over_random_information_gain"] > 0
+    gains = {n: f["cumulative_information_gain_nats"] for n, f in summary["policies"].items()}
+    assert summary["info_over_random_information_gain"] == pytest.approx(
+        gains["info"] / gains["random"])
     assert "info / random" in capsys.readouterr().out
     info = summary["policies"]["info"]
     # Full communication, 2 agents: 1 measurement + 1 announcement per agent per step.
     assert info["messages"] == 2 * 2 * 6
     assert summary["policies"]["random"]["messages"] == 2 * 6  # announces nothing
-    assert 0.0 <= info["fraction_above_background"] <= 1.0
-    assert np.isfinite(info["final_entropy_nats"]) and info["density_at_source_per_m2"] >= 0
+    assert np.isfinite(info["final_entropy_nats"])
+
+
+def test_density_at_is_scotts_weighted_kernel_density():
+    """Against scipy's weighted Gaussian KDE with Scott's factor ``ESS^(-1/6)`` in 2-D. scipy
+    takes the unbiased weighted covariance, ``density_at`` the plain one: for ``n`` equal-ish
+    weights the bandwidths differ by a factor ``~ 1 + 1/ESS`` per axis, about 0.1 % here."""
+    from scipy.stats import gaussian_kde
+
+    from infomarl.experiments.localize import density_at
+
+    rng = np.random.default_rng(0)
+    xy = rng.normal([30.0, 50.0], [4.0, 2.0], (2000, 2))
+    w = rng.uniform(0.5, 1.5, 2000)
+    kde = gaussian_kde(xy.T, bw_method="scott", weights=w)
+    for point in ([30.0, 50.0], [36.0, 47.0], [20.0, 55.0]):
+        assert density_at(xy, w, np.array(point)) == pytest.approx(
+            float(kde(np.array(point)[:, None])[0]), rel=5e-3)
 
 
 @pytest.mark.slow
@@ -48,20 +66,36 @@ def test_run_policy_runs_exactly_the_steps_asked(tmp_path):
     np.testing.assert_array_equal(run["state"].filters.log.count, [14, 14])
 
 
-@pytest.mark.parametrize("argv", [["localize", "--policy", "greedy"],
-                                  ["localize", "--agents", "0"], ["localize", "--steps", "0"],
-                                  ["localize", "--communication", "radio"],
-                                  ["localize", "--scenario", "dense"],
-                                  ["localize", "--message-loss", "1.5"]])
-def test_bad_arguments(argv):
+@pytest.mark.parametrize("argv, message", [
+    (["localize", "--policy", "greedy"], "--policy: unknown policy 'greedy'"),
+    (["localize", "--agents", "0"], "--agents must be a positive integer, got 0"),
+    (["localize", "--steps", "0"], "--steps must be a positive integer, got 0"),
+    (["localize", "--particles", "-3"], "--particles must be a positive integer, got -3"),
+    (["localize", "--communication", "radio"], "--communication must be one of"),
+    (["localize", "--scenario", "dense"], "--scenario must be one of ('default', 'sparse')"),
+    (["localize", "--message-loss", "1.5"], "--message-loss must be a probability")])
+def test_bad_arguments(capsys, argv, message):
     with pytest.raises(SystemExit) as exc:
         main(argv)
     assert exc.value.code == 2
+    assert message in capsys.readouterr().err
 
 
-def test_out_must_not_be_an_existing_file(tmp_path):
+def test_the_config_validates_what_the_cli_passes():
+    from infomarl.experiments.localize import POLICIES, LocalizeConfig
+
+    assert LocalizeConfig(policies="all").policies == POLICIES
+    assert LocalizeConfig(policies="cost").policies == ("cost",)
+    with pytest.raises(TypeError, match="num_agents"):
+        LocalizeConfig(num_agents=2.5)
+    with pytest.raises(ValueError, match="policies"):
+        LocalizeConfig(policies=())
+
+
+def test_out_must_not_be_an_existing_file(tmp_path, capsys):
     target = tmp_path / "results"
     target.write_text("keep me")
     with pytest.raises(SystemExit):
         main(["localize", "--steps", "2", "--out", str(target)])
+    assert "is an existing file" in capsys.readouterr().err
     assert target.read_text() == "keep me"

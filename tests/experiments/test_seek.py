@@ -66,7 +66,17 @@ def test_summarize_standard_errors():
     assert math.isclose(s["mean_se"], np.std([4, 6, 8, 10], ddof=1) / 2)
     assert math.isclose(s["failure_rate"], 1 / 3)
     assert math.isclose(s["failure_rate_se"], math.sqrt((1 / 3) * (2 / 3) / 6))
-    assert s["median_se"] > 0 and s["p95_se"] >= 0
+    # The bootstrap standard errors against the exact bootstrap (all 4^4 resamples of the
+    # four arrivals, equally likely): 400 resamples estimate an s.e. to a relative
+    # 1 / sqrt(2 * 399) = 3.5 %; 4 of those (14 %) is the tolerance.
+    t = np.array([4.0, 6.0, 8.0, 10.0])
+    every = t[np.stack(np.meshgrid(*[np.arange(4)] * 4, indexing="ij"), -1).reshape(-1, 4)]
+    for key, stat in (("median_se", np.median), ("p95_se", lambda v: np.percentile(v, 95))):
+        exact = np.std([stat(v) for v in every])
+        assert s[key] == pytest.approx(exact, rel=0.14), key
+    one = summarize(EpisodeResults(np.array([5, 9]), np.array([True, False]), np.zeros(2, int),
+                                   np.ones(2, int), 0, 1.0), 9)
+    assert one["mean"] == 5.0 and one["mean_se"] == one["median_se"] == math.inf
 
 
 @pytest.mark.slow
@@ -86,14 +96,19 @@ def test_cli_seek_writes_summary_and_figure(tmp_path, capsys):
     assert (out / "seek.png").stat().st_size > 0
 
 
-def test_config_and_cli_errors(tmp_path):
+def test_config_and_cli_errors(tmp_path, capsys):
     with pytest.raises(ValueError, match="policy"):
         SeekConfig(policies=("levy",))
     with pytest.raises(ValueError, match="episodes"):
         SeekConfig(episodes=0)
+    assert SeekConfig(policies="greedy, random").policies == ("greedy", "random")
     with pytest.raises(ValueError, match="lambda_over_dx"):
         run_seek(SeekConfig(lambda_over_dx=0.5, out=str(tmp_path)))
-    for bad in (["--lambda-over-dx", "0.5"], ["--r-dt", "0"], ["--dims", "4"],
-                ["--policy", "levy"], ["--episodes", "0"]):
+    for bad, message in ((["--lambda-over-dx", "0.5"], "--lambda-over-dx"),
+                         (["--r-dt", "0"], "--r-dt"), (["--dims", "4"], "--dims"),
+                         (["--policy", "levy"], "--policy: unknown policy 'levy'"),
+                         (["--episodes", "0"], "--episodes must be a positive integer"),
+                         (["--batch", "0"], "--batch must be a positive integer")):
         with pytest.raises(SystemExit):
             main(["seek", *bad, "--out", str(tmp_path)])
+        assert message in capsys.readouterr().err, bad

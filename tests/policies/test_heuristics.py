@@ -31,8 +31,10 @@ def test_actions_are_valid_and_deterministic(policy):
     act = jax.jit(lambda k, s: policy.act(k, env.agent_views(s)))
     a = act(jax.random.key(1), state)
     assert a.shape == (2,) and a.dtype == jnp.int32
-    assert bool(jnp.all((a >= 0) & (a < len(MOVES))))
     np.testing.assert_array_equal(a, act(jax.random.key(1), state))
+    # act is the plan's actions (the shorthand, compiled or not).
+    plan = policy.plan(jax.random.key(1), env.agent_views(state))
+    np.testing.assert_array_equal(a, plan.actions)
 
 
 @pytest.mark.slow

@@ -119,7 +119,7 @@ def test_mpe_smoke_continuous():
     assert acts.min() >= -1.0 and acts.max() <= 1.0 and acts.std() > 0
     assert bool(jnp.all(jnp.isfinite(metrics["critic_loss"])))
     obs = jax.random.normal(jax.random.key(1), (3, 18))
-    a = vm3ac.act(state.params.policy, obs)
+    a = vm3ac.act(None, state.params.policy, obs)
     assert a.shape == (3, 5) and bool(jnp.all((a >= 0.0) & (a <= 1.0)))
 
 
@@ -135,6 +135,6 @@ def test_penalty_game_is_learned_with_the_matrix_preset():
         jax.random.split(jax.random.key(0), 8))
     solved = 0
     for s in range(8):
-        a = vm3ac.act(take(state.params.policy, s), jnp.ones((2, 1)))
+        a = vm3ac.act(None, take(state.params.policy, s), jnp.ones((2, 1)))
         solved += int(float(env.payoff[a[0], a[1]]) == 10.0)
     assert solved >= 4, solved

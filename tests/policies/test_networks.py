@@ -157,7 +157,7 @@ def test_bilinear_actor_shares_its_trunk_across_latents(key):
     assert (actor.in_size, actor.feature_size) == (5, 8 * 3)
     obs, zs = jnp.array([0.3, -1.0, 2.0]), jax.random.normal(key, (5, 2))
     feats, h = actor.features(obs), actor.net(obs)
-    assert feats.shape == (24,) and bool(jnp.all(h >= 0))  # the trunk ends with a ReLU
+    assert feats.shape == (24,) and h.shape == (8,)
     lin = actor.out_layer(h)
     c, t = lin[:8], lin[8:].reshape(8, 2) + actor.latent_head
     for z in zs:

@@ -31,64 +31,93 @@ def test_act_stacks_a_dict_in_the_env_agent_order(params):
     """A dict is read by agent name, whatever its insertion order (it used to be stacked in
     the dict's order)."""
     obs = jax.random.normal(jax.random.key(1), (3, 2)) * 3
-    ordered = vm3ac.act(params, obs, 2)
+    ordered = vm3ac.act(None, params, obs, 2)
     shuffled = {"world_state": jnp.zeros(6), "agent_2": obs[2], "agent_0": obs[0],
                 "agent_1": obs[1]}
-    assert vm3ac.act(params, shuffled, 2).tolist() == ordered.tolist()
+    assert vm3ac.act(None, params, shuffled, 2).tolist() == ordered.tolist()
     key = jax.random.key(5)
-    assert (vm3ac.act(params, shuffled, 2, key=key).tolist()
-            == vm3ac.act(params, obs, 2, key=key).tolist())
+    assert (vm3ac.act(key, params, shuffled, 2).tolist()
+            == vm3ac.act(key, params, obs, 2).tolist())
     # The agents see different things, so their order changes the distributions.
     z = jax.nn.one_hot(2, 4)
     assert not np.allclose(params.policy.dist(obs, z), params.policy.dist(obs[::-1], z))
     with pytest.raises(ValueError, match="missing agents"):
-        vm3ac.act(params, {"agent_0": obs[0], "agent_1": obs[1]})
+        vm3ac.act(None, params, {"agent_0": obs[0], "agent_1": obs[1]})
 
 
 def test_act_latents_and_masks(params):
     obs = jax.random.normal(jax.random.key(2), (3, 2))
     policy = params.policy
-    a0 = vm3ac.act(policy, obs)
+    a0 = vm3ac.act(None, policy, obs)
     assert a0.dtype == jnp.int32 and a0.shape == (3,)
-    assert a0.tolist() == vm3ac.act(policy, obs, 0).tolist()  # z = 0: the first value
-    assert a0.tolist() == vm3ac.act(policy, obs, jax.nn.one_hot(0, 4)).tolist()
+    assert a0.tolist() == vm3ac.act(None, policy, obs, 0).tolist()  # z = 0: the first value
+    assert a0.tolist() == vm3ac.act(None, policy, obs, jax.nn.one_hot(0, 4)).tolist()
     # Decentralized: agent 0's action does not change when the others see something else.
     other = obs.at[1:].set(jax.random.normal(jax.random.key(3), (2, 2)) * 5)
-    assert int(vm3ac.act(policy, other)[0]) == int(a0[0])
+    assert int(vm3ac.act(None, policy, other)[0]) == int(a0[0])
     # A mask that leaves one action per agent forces it, sampled or greedy.
     mask = jnp.zeros((3, 3), bool).at[:, 1].set(True)
-    assert vm3ac.act(policy, obs, mask=mask).tolist() == [1, 1, 1]
-    assert vm3ac.act(policy, obs, key=jax.random.key(4), mask=mask).tolist() == [1, 1, 1]
+    assert vm3ac.act(None, policy, obs, mask=mask).tolist() == [1, 1, 1]
+    assert vm3ac.act(jax.random.key(4), policy, obs, mask=mask).tolist() == [1, 1, 1]
     # z="best" needs a chosen z*; once set, it is the stored latent.
     with pytest.raises(ValueError, match="z\\*"):
-        vm3ac.act(policy, obs, "best")
+        vm3ac.act(None, policy, obs, "best")
     chosen = eqx.tree_at(lambda p: (p.best_z, p.has_best), policy,
                          (jax.nn.one_hot(3, 4), jnp.ones(())))
-    assert vm3ac.act(chosen, obs, "best").tolist() == vm3ac.act(policy, obs, 3).tolist()
+    assert (vm3ac.act(None, chosen, obs, "best").tolist()
+            == vm3ac.act(None, policy, obs, 3).tolist())
     with pytest.raises(ValueError, match="unknown `z`"):
-        vm3ac.act(policy, obs, "greedy")
+        vm3ac.act(None, policy, obs, "greedy")
 
 
 def test_act_continuous_maps_onto_the_env_bounds():
     spec = EnvSpec(("a", "b"), 2, 4, False, False, 2, 0.0, 1.0)  # Box(0, 1) actions
     p = eqx.filter_jit(vm3ac.init_params)(jax.random.key(0), VM3ACConfig(hidden=(8,),
                                                                           latent_dim=2), spec)
-    a = vm3ac.act(p, jnp.ones((2, 2)))
+    a = vm3ac.act(None, p, jnp.ones((2, 2)))
     mean, _ = p.policy.dist(jnp.ones((2, 2)), jnp.zeros(2))
     assert np.allclose(a, (jnp.tanh(mean) + 1) / 2, atol=1e-6)
-    sampled = vm3ac.act(p, jnp.ones((2, 2)), key=jax.random.key(0))
+    sampled = vm3ac.act(jax.random.key(0), p, jnp.ones((2, 2)))
     assert bool(jnp.all((sampled >= 0) & (sampled <= 1))) and not np.allclose(sampled, a)
 
 
 def test_act_rejects_bad_input(params):
     with pytest.raises(ValueError, match="obs"):
-        vm3ac.act(params, jnp.ones((2, 2)))
+        vm3ac.act(None, params, jnp.ones((2, 2)))
     with pytest.raises(ValueError, match="`z`"):
-        vm3ac.act(params, jnp.ones((3, 2)), jnp.zeros(5))
+        vm3ac.act(None, params, jnp.ones((3, 2)), jnp.zeros(5))
     with pytest.raises(ValueError, match="mask"):
-        vm3ac.act(params, jnp.ones((3, 2)), mask=jnp.ones((3, 4), bool))
+        vm3ac.act(None, params, jnp.ones((3, 2)), mask=jnp.ones((3, 4), bool))
     with pytest.raises(TypeError, match="params"):
-        vm3ac.act("weights", jnp.ones((3, 2)))
+        vm3ac.act(None, "weights", jnp.ones((3, 2)))
+    with pytest.raises(TypeError, match="PRNG key"):
+        vm3ac.act(7, params, jnp.ones((3, 2)))
+
+
+def test_act_takes_the_key_first_and_the_old_order_for_one_release(params):
+    """``act(key, params, obs, z)``; the earlier ``act(params, obs, z, key)`` (positional or
+    ``key=``) gives the same actions with a DeprecationWarning, and a raw ``uint32[2]`` key
+    counts as a key. Inside ``jit`` the new order needs no warning."""
+    import warnings
+
+    obs = jax.random.normal(jax.random.key(6), (3, 2))
+    key = jax.random.key(7)
+    sampled, greedy = vm3ac.act(key, params, obs, 2), vm3ac.act(None, params, obs, 2)
+    old_calls = [((params, obs, 2, key), {}), ((params, obs, 2), {"key": key}),
+                 ((params, obs), {"z": 2, "key": key})]
+    for args, kwargs in old_calls:
+        with pytest.warns(DeprecationWarning, match=r"act\(key, params, obs, z\)"):
+            assert vm3ac.act(*args, **kwargs).tolist() == sampled.tolist()
+    with pytest.warns(DeprecationWarning):
+        assert vm3ac.act(params, obs, 2).tolist() == greedy.tolist()
+    raw = jax.random.key_data(key)
+    assert raw.dtype == jnp.uint32 and raw.shape == (2,)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        assert vm3ac.act(raw, params, obs, 2).tolist() == vm3ac.act(
+            jax.random.wrap_key_data(raw), params, obs, 2).tolist()
+        jitted = jax.jit(lambda k, o: vm3ac.act(k, params, o, 2))
+        assert jitted(key, obs).tolist() == sampled.tolist()
 
 
 def test_shared_seed_gives_every_agent_the_same_latent():

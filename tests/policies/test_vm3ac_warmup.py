@@ -26,7 +26,7 @@ def _optimal_seeds(algorithm: str, z, **overrides) -> int:
     found = 0
     for s in range(SEEDS):
         policy = take(state.params.policy, s)
-        a = vm3ac.act(policy, jnp.ones((2, 1)), z)
+        a = vm3ac.act(None, policy, jnp.ones((2, 1)), z)
         found += int(float(env.payoff[a[0], a[1]]) == env.optimal_value)
     return found
 
