@@ -60,3 +60,19 @@ def pytest_runtest_makereport(item, call):
 def pytest_make_collect_report(collector):
     outcome = yield
     _fail_missing(outcome.get_result())
+
+
+# -- a quick exit for xdist workers -------------------------------------------------------------
+# At the end of a run execnet gives each worker 5 s to finish and then sends it a SIGINT. A
+# worker that has run many tests holds a large heap (compiled programs, traced jaxprs,
+# hypothesis' data), and the full garbage collection its teardown triggers could outlast
+# that, so the interrupt landed inside hypothesis' gc callback (the Python code that runs at
+# the end of each collection), which printed a KeyboardInterrupt traceback. Dropping JAX's
+# caches and collecting once here, then freezing what survives (no later collection walks it
+# again), makes that teardown short. This hook runs before xdist reports the worker finished.
+def pytest_sessionfinish(session, exitstatus):
+    import gc
+
+    jax.clear_caches()
+    gc.collect()
+    gc.freeze()

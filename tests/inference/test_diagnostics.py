@@ -65,7 +65,22 @@ def test_weighted_belief_is_resampled_to_its_weighted_moments():
     assert ess_w == pytest.approx(float(belief.ess()), rel=1e-3)
     # With a key the resampling is random but the moments are the same.
     keyed = diagnostics.to_inference_data(belief, jax.random.key(0))
+    assert np.asarray(keyed["posterior"]["x"]).size == n
     assert abs(np.asarray(keyed["posterior"]["x"]).mean() - 1.0) < 0.1
+
+
+def test_without_a_key_the_resampling_is_offset_half_systematic():
+    """Deterministic: two values weighted 1/4, 3/4 (each repeated 200 times) come out within
+    one particle of those shares, and two particles weighted so keep both, once each."""
+    theta = jnp.array([[1.0, 2.0, 0.0], [3.0, 4.0, 1.0]])
+    log_w = jnp.log(jnp.array([0.25, 0.75]))
+    big = ParticleBelief(SourceParams.unstack(jnp.repeat(theta, 200, axis=0)),
+                         jnp.repeat(log_w, 200))
+    x = np.asarray(diagnostics.to_inference_data(big)["posterior"]["x"]).ravel()
+    assert abs(np.mean(x == 1.0) - 0.25) <= 1 / 400
+    small = ParticleBelief(SourceParams.unstack(theta), log_w)
+    x = np.asarray(diagnostics.to_inference_data(small)["posterior"]["x"]).ravel()
+    np.testing.assert_array_equal(np.sort(x), [1.0, 3.0])
 
 
 def test_source_params_and_bad_input():

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from infomarl.inference import diagnostics, mcmc
-from infomarl.inference.belief import ParticleBelief
 from infomarl.inference.mcmc import nuts
 from infomarl.plumes import GaussianSensor, Scenario, SourceParams, SourcePrior
 from tests.inference._models import LinearRatePlume
@@ -76,24 +75,6 @@ def test_arviz_summaries_work_on_nuts_and_beliefs(linear_run):
     rhat = diagnostics.rhat(idata)
     # Two chains on a well-identified 1-D Gaussian: split-R-hat within 1.01 (arviz guidance).
     assert rhat["log_rate"] < 1.01
-
-
-def test_weighted_belief_converts_by_deterministic_resampling():
-    theta = jnp.array([[1.0, 2.0, 0.0], [3.0, 4.0, 1.0]])
-    belief = ParticleBelief(SourceParams.unstack(theta), jnp.log(jnp.array([0.25, 0.75])))
-    big = ParticleBelief(SourceParams.unstack(jnp.repeat(theta, 200, axis=0)),
-                         jnp.repeat(jnp.log(jnp.array([0.25, 0.75])), 200))
-    data = diagnostics.to_inference_data(big)
-    x = np.asarray(data["posterior"]["x"]).ravel()
-    # Offset-1/2 systematic resampling reproduces the weights to within one particle.
-    assert abs(np.mean(x == 1.0) - 0.25) <= 1 / 400
-    keyed = diagnostics.to_inference_data(big, key=jax.random.key(0))
-    assert np.asarray(keyed["posterior"]["x"]).size == 400
-    # Two particles weighted 1/4, 3/4: offset-1/2 systematic resampling keeps both, once each.
-    small = np.asarray(diagnostics.to_inference_data(belief)["posterior"]["x"]).ravel()
-    np.testing.assert_array_equal(np.sort(small), [1.0, 3.0])
-    with pytest.raises(TypeError, match="data"):
-        diagnostics.to_inference_data(42)
 
 
 def test_nuts_bad_input():
