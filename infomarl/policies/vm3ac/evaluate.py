@@ -7,6 +7,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from infomarl._validation import check_positive_int
 from infomarl.envs.spec import vectorize
 from infomarl.policies.vm3ac.policy import (
     Policy,
@@ -42,8 +43,7 @@ def _check(policy, num_episodes, mode):
         raise TypeError(f"`policy` must be a Policy, got {type(policy).__name__}")
     if mode not in EVAL_MODES:
         raise ValueError(f"unknown `mode` {mode!r}; choose from {EVAL_MODES}")
-    if isinstance(num_episodes, bool) or not isinstance(num_episodes, int) or num_episodes <= 0:
-        raise ValueError(f"`num_episodes` must be a positive integer, got {num_episodes!r}")
+    check_positive_int("num_episodes", num_episodes)
     if mode == "best":
         _resolve_latent(policy, "best")  # a clear error without a chosen z*
 
