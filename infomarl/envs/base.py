@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import abc
-from typing import Any
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -12,7 +12,7 @@ import numpy as np
 
 from infomarl.types import Array, PRNGKey
 
-__all__ = ["MultiAgentEnv", "Discrete", "Box"]
+__all__ = ["MultiAgentEnv", "Discrete", "Box", "Plan"]
 
 
 class Discrete(eqx.Module):
@@ -108,3 +108,19 @@ def stack_actions(env: MultiAgentEnv, actions: dict[str, Array]) -> Array:
     if missing:
         raise ValueError(f"`actions` is missing agents {missing}")
     return jnp.stack([jnp.asarray(actions[a]) for a in env.agents])
+
+
+class Plan(NamedTuple):
+    """A team's decision for one step: what every planner returns.
+
+    Attributes:
+        actions: ``[A]`` int32 move indices (into :data:`~infomarl.envs.MOVES` for
+            ``PlumeSearch``, into :func:`~infomarl.envs.source_seeking.grid_moves` for
+            ``SourceSeeking``).
+        targets: what the agents announce to their teammates, or ``None`` (no messages):
+            ``[A, 2]`` look-ahead points (m) in ``PlumeSearch``, ``[A, d]`` int32 cells in
+            ``SourceSeeking``.
+    """
+
+    actions: Array
+    targets: Array | None = None

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from infomarl._validation import check_positive_int, is_concrete
-from infomarl.envs.base import Box, Discrete, MultiAgentEnv, stack_actions
+from infomarl.envs.base import Box, Discrete, MultiAgentEnv, Plan, stack_actions
 from infomarl.inference import decentralized, particle_filter
 from infomarl.inference.belief import ParticleBelief
 from infomarl.inference.decentralized import FLOATS_PER_MEASUREMENT, SharingState
@@ -20,7 +20,7 @@ from infomarl.plumes.source import Scenario, SourceParams
 from infomarl.tree import take
 from infomarl.types import Array, PRNGKey
 
-__all__ = ["PlumeSearch", "PlumeSearchState", "AgentView", "Plan", "check_plan", "MOVES",
+__all__ = ["PlumeSearch", "PlumeSearchState", "AgentView", "check_plan", "MOVES",
            "COMMUNICATION_MODES", "ACTION_MODES", "START_MODES", "FLOATS_PER_ANNOUNCEMENT",
            "posterior_entropy"]
 
@@ -136,18 +136,6 @@ class AgentView(NamedTuple):
         per-agent planner ``act(key, view_i)`` runs for the team as
         ``jax.vmap(act, in_axes=(0, AgentView.in_axes()))(keys, views)``."""
         return AgentView(0, 0, 0, 0, 0, 0, 0, 0, None, None)
-
-
-class Plan(NamedTuple):
-    """A team's decision for one step.
-
-    Attributes:
-        actions: ``[A]`` int32 move indices into :data:`~infomarl.envs.MOVES`.
-        targets: ``[A, 2]`` targets (m) the agents announce, or ``None`` (no messages).
-    """
-
-    actions: Array
-    targets: Array | None = None
 
 
 def check_plan(plan, num_agents: int, name: str = "planner") -> Plan:

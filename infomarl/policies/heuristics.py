@@ -4,7 +4,8 @@ A planner sees the world only through :class:`~infomarl.envs.plume_search.AgentV
 each agent knows) and returns a :class:`Plan`: one move per agent (indices into
 :data:`infomarl.envs.MOVES`) and, optionally, the targets the agents announce to their
 teammates. A :class:`Heuristic` is ``(name, plan)``; ``heuristic.act(key, views)`` gives the
-moves alone. Everything is pure and jittable.
+moves alone. Everything is pure and jittable. The source-seeking heuristics
+(:mod:`infomarl.policies.seeking`) have the same shape on ``SourceSeeking``'s views.
 
 The information heuristic coordinates by messages: agents choose one after another, and agent
 ``i`` takes into account the look-ahead targets of the agents before it *that reached it* over
@@ -30,25 +31,32 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from infomarl.envs.plume_search import MOVES, AgentView, Plan, check_plan
+from infomarl.envs.base import Plan
+from infomarl.envs.plume_search import MOVES, AgentView, check_plan
 from infomarl.inference.information import expected_information_gain
-
-# The source-seeking heuristics (infotaxis on SourceSeeking) live in policies.seeking.
-from infomarl.policies.seeking import (
-    SeekingHeuristic,
-    greedy,
-    infotaxis,
-    mean_distance,
-    random_walk,
-    space_aware_infotaxis,
-)
 from infomarl.tree import take
 from infomarl.types import Array, PRNGKey
 
 __all__ = ["Plan", "Heuristic", "planner", "per_agent", "check_plan", "info_gain_motion",
-           "cost_weight_motion", "random_motion", "team_actions_dict", "null_position",
-           "SeekingHeuristic", "infotaxis", "space_aware_infotaxis", "greedy", "mean_distance",
-           "random_walk"]
+           "cost_weight_motion", "random_motion", "team_actions_dict", "null_position"]
+
+# The source-seeking heuristics live in ``infomarl.policies.seeking``; importing them from
+# here still works for one release, with a DeprecationWarning.
+_MOVED_TO_SEEKING = ("SeekingHeuristic", "infotaxis", "space_aware_infotaxis", "greedy",
+                     "mean_distance", "random_walk")
+
+
+def __getattr__(name: str):
+    if name in _MOVED_TO_SEEKING:
+        import warnings
+
+        from infomarl.policies import seeking
+
+        warnings.warn(f"infomarl.policies.heuristics.{name} moved to "
+                      f"infomarl.policies.seeking.{name}; the old path goes in the next release",
+                      DeprecationWarning, stacklevel=2)
+        return getattr(seeking, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class Heuristic(NamedTuple):
