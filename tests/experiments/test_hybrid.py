@@ -237,16 +237,16 @@ def test_train_then_evaluate_hybrid_on_the_command_line(tmp_path, capfd):
 
 @pytest.mark.parametrize("argv, message", [
     (["train", "hybrid", "--algo", "dqn"], "unknown --algo 'dqn'"),
-    (["train", "hybrid", "--env", "matrix:climbing"], "--env is not used by `train hybrid`"),
+    (["train", "hybrid", "--env", "matrix:climbing"], "unrecognized arguments: --env"),
     (["train", "hybrid", "--task", "sprint"], "unknown hybrid task 'sprint'"),
     (["train", "hybrid", "--task-kwargs", '{"scenario": "dense"}'], "unknown scenario"),
     (["train", "hybrid", "--task-kwargs", '{"reward": {"energy": -1}}'],
      "`energy` must be a finite number >= 0"),
     (["train", "hybrid", "--task-kwargs", '{"max_steps": 10, "macro_steps": 3}'],
      r"`max_steps` \(10\) must be a multiple of `macro_steps` \(3\)"),
-    (["train", "vm3ac"], "--env is required"),
-    (["evaluate", "hybrid"], "needs the CHECKPOINT"),
-    (["evaluate", "hybrid", "/nonexistent/run"], "no checkpoint at"),
+    (["train", "vm3ac"], "arguments are required: --env"),
+    (["evaluate", "hybrid"], "arguments are required: CHECKPOINT"),
+    (["evaluate", "hybrid", "/nonexistent/run"], "no checkpoint header at '/nonexistent/run"),
 ])
 def test_bad_hybrid_arguments(argv, message, tmp_path, capfd):
     with pytest.raises(SystemExit) as exc:
