@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from infomarl._validation import check_positive_int
 from infomarl.envs.hybrid import (
     COMMUNICATE,
     DECISIONS,
@@ -100,9 +101,7 @@ class HybridTask:
             raise ValueError(f"unknown scenario {self.scenario!r}; choose from "
                              f"{tuple(SCENARIOS)}")
         for name in ("num_agents", "num_particles", "max_steps", "macro_steps"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"`{name}` must be a positive integer, got {v!r}")
+            check_positive_int(name, getattr(self, name))
         if self.max_steps % self.macro_steps:
             raise ValueError(f"`max_steps` ({self.max_steps}) must be a multiple of "
                              f"`macro_steps` ({self.macro_steps})")
@@ -979,8 +978,7 @@ def run_train_hybrid(algo: str, *, out, steps: int = 4000, seeds: int = 1, seed:
     task = get_task(task)
     for name, v in (("steps", steps), ("seeds", seeds), ("eval_every", eval_every),
                     ("eval_episodes", eval_episodes)):
-        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
-            raise ValueError(f"`{name}` must be a positive integer, got {v!r}")
+        check_positive_int(name, v)
     env = make_hybrid_env(task)
     config = hybrid_learner_config(algo, env, steps, learner)
     trainer = vm3ac.make_trainer(config, env)
