@@ -8,8 +8,7 @@ with NUTS on its own measurements only, and the ``A`` sets of draws are combined
 Gaussian-product rule of consensus Monte Carlo (Scott et al. 2016) or by the product of
 Gaussian fits (Neiswanger et al. 2014). Because ``prod_a p_a(theta) ∝ p(theta | all data)``,
 the combination is exact when every subposterior is Gaussian; it is an approximation otherwise
-(see :func:`consensus_monte_carlo` for when it fails). Re-exported by
-``infomarl.inference.decentralized``.
+(see :func:`consensus_monte_carlo` for when it fails).
 """
 
 from __future__ import annotations
@@ -255,10 +254,8 @@ def consensus_monte_carlo(key: PRNGKey, scenario: Scenario, xy: ArrayLike, y: Ar
     whole team (all agents share the padded shape ``[T]``), warmup and sampling as one
     ``lax.scan``. Each agent adapts its own step size and diagonal (or dense) mass matrix. A
     vmapped NUTS step lasts as long as the deepest tree in the batch, so an agent with a hard
-    posterior slows the others down, but it is still far cheaper than ``A`` sequential runs of
-    these small models (2-core CPU, 500 + 1000 steps: 0.46 s for ``A = 4`` and 1.5 s for
-    ``A = 16`` once compiled, against 14 s and 50 s for a loop over one numpyro ``MCMC`` with
-    ``jit_model_args=True``). The compilation (~6-15 s on CPU) is cached across calls with the
+    posterior slows the others down; the batch still spares ``A`` sequential runs, each paying
+    the per-step overhead of a small model. The compilation is cached across calls with the
     same shapes, sample counts, settings and scenario structure. No progress bar.
 
     **Where the Gaussian-product rule is applied** (``space``). The default ``"constrained"``
@@ -270,10 +267,8 @@ def consensus_monte_carlo(key: PRNGKey, scenario: Scenario, xy: ArrayLike, y: Ar
     draw lies inside the box. Both product identities are exact; the choice is about *which
     coordinates make the subposteriors Gaussian*. With a likelihood that is Gaussian in the
     position (the regime where consensus Monte Carlo is valid at all) and the source away from
-    the walls, the subposteriors are Gaussian in ``theta`` and the logit map skews them: in the
-    linear-Gaussian test (4 agents, subposterior sd 0.2-0.5 m in a 10 m box, 3 keys) the
-    constrained combination was within 0.05 full-posterior sd of the exact posterior mean, the
-    unconstrained one biased by 0.09-0.17 sd in one coordinate. Hence the default. Prefer
+    the walls, the subposteriors are Gaussian in ``theta`` and the logit map skews them, which
+    biases the unconstrained combination. Hence the default. Prefer
     ``"unconstrained"`` when subposteriors press against a wall (a truncated Gaussian in
     ``theta`` is closer to Gaussian in ``z``); with ``"constrained"`` combined draws can then
     fall outside the box, which ``ConsensusResult.outside_box`` reports.
