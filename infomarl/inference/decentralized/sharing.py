@@ -28,9 +28,9 @@ from infomarl.types import Array
 
 __all__ = ["SharingState", "measurement_sharing", "FLOATS_PER_MEASUREMENT"]
 
-#: A forwarded measurement carries x, y (m) and the value; its id (origin, time) rides in the
-#: message header and is not counted as payload.
 FLOATS_PER_MEASUREMENT = 3
+"""Payload floats of one forwarded measurement: x, y (m) and the value. Its id (origin, time)
+rides in the message header and is not counted (``TeamInfo.floats``)."""
 
 
 class SharingState(NamedTuple):

@@ -126,3 +126,27 @@ def test_agreement_measures():
     assert abs(float(out.mahalanobis[1]) - 1.0) < 0.15
     assert abs(float(out.disagreement) - 1.0) < 0.15  # both 1 m from their midpoint
     assert np.isnan(dc.agreement(team).kl).all()
+
+
+# -- names that went private ------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["gossip", "metropolis_weights", "quadratic_features",
+                                  "fit_log_likelihood", "NUM_COEFFS"])
+def test_former_public_stages_warn_and_still_resolve(name):
+    with pytest.warns(DeprecationWarning, match=f"decentralized.consensus._{name}"):
+        value = getattr(dc, name)
+    if name == "NUM_COEFFS":
+        assert value == NUM_COEFFS
+    else:
+        assert callable(value)
+    with pytest.raises(AttributeError, match="no_such_name"):
+        dc.no_such_name  # noqa: B018
+
+
+def test_former_gossip_still_averages():
+    with pytest.warns(DeprecationWarning):
+        gossip, metropolis_weights = dc.gossip, dc.metropolis_weights
+    x = jax.random.normal(jax.random.key(1), (7, 3))
+    w = jnp.broadcast_to(metropolis_weights(dc.ring_graph(7).adjacency), (200, 7, 7))
+    # Metropolis weights on a ring of 7 contract the disagreement by their second eigenvalue
+    # 1/3 + 2/3 cos(2 pi / 7) = 0.75 per round: after 200 rounds only float32 round-off is left.
+    np.testing.assert_allclose(gossip(x, w), jnp.broadcast_to(x.mean(0), (7, 3)), atol=1e-5)
