@@ -189,8 +189,7 @@ def likelihood_consensus(scenario: Scenario, *, num_rounds: int = 10, clip: floa
     ``W_ij = 1 / (1 + max(d_i, d_j))`` on each round's realized links, doubly stochastic so the
     mean is preserved (Xiao & Boyd 2004); a lost exchange is skipped in both directions) give
     each agent ``i`` an estimate ``A_alive * mean_j alpha_j`` of the team's summed
-    coefficients.
-    Agent ``i`` reweights with its own measurement exactly plus the teammates' part
+    coefficients. Agent ``i`` reweights with its own measurement exactly plus the teammates' part
     ``phi . (sum - alpha_i)``, and its MCMC moves target the prior, its own log and the
     accumulated teammates' factor. As rounds grow the consensus error vanishes and the
     agents' posteriors approach the centralized one up to the fit error of the quadratic
