@@ -90,7 +90,7 @@ def centralized_run(scenario, num_particles, xy, y, seed=0):
     def run(state, key):
         def body(state, inputs):
             k, xy_t, y_t = inputs
-            return kernel(k, state, scenario, xy_t, y_t)
+            return kernel.step(k, state, scenario, xy_t, y_t)
 
         return jax.lax.scan(body, state, (jax.random.split(key, steps), xy, y))
 

@@ -122,9 +122,9 @@ def test_sharing_on_complete_graph_is_the_centralized_filter(x64):
     team, _ = run_team(scheme, sc, lambda t: dc.complete_graph(a), a, n, steps)
     # Reference: each agent's filter given *all* measurements of each step, in origin order,
     # with the key the scheme hands that agent (same batched team kernel).
-    kernel = pf.build_team_kernel()
+    kernel = pf.build_kernel().team_step
     ref = scheme.init(jax.random.key(0), a, n, steps * a).filters
-    single = pf.build_kernel()
+    single = pf.build_kernel().step
     solo = [take(ref, i) for i in range(a)]
     for t in range(steps):
         xy = survey(t, a, steps)

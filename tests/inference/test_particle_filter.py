@@ -160,7 +160,7 @@ def test_same_key_is_bit_identical_and_jit_matches_eager(x64):
     scenario = linear_scenario(sigma=0.1)
     xy = jnp.array([[1.0, 0.0], [2.0, 10.0], [1.5, 20.0]])
     y = jnp.array([1.2, 2.7, 1.9])
-    kernel = pf.build_kernel()
+    step = pf.build_kernel().step
 
     def go(kern):
         state = pf.init(jax.random.key(0), scenario, 200, capacity=4)
@@ -170,12 +170,12 @@ def test_same_key_is_bit_identical_and_jit_matches_eager(x64):
             infos.append(info)
         return state, infos
 
-    (a, infos), (b, _) = go(jax.jit(kernel)), go(jax.jit(kernel))
+    (a, infos), (b, _) = go(jax.jit(step)), go(jax.jit(step))
     assert bool(infos[0].resampled) and int(infos[0].num_stages) > 1
     for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
     assert a.belief.log_weights.dtype == jnp.float64
-    eager, _ = go(kernel)
+    eager, _ = go(step)
     # Eager and compiled XLA fuse the arithmetic differently: equal to float64 rounding
     # (1e-10 relative is ~10^6 ulp, far above reassociation, far below any changed decision).
     np.testing.assert_allclose(eager.belief.array(), a.belief.array(), rtol=1e-10, atol=1e-10)
@@ -204,14 +204,14 @@ def test_vmap_over_a_team_of_filters():
     a = 3
     keys = jax.random.split(jax.random.key(0), a)
     states = jax.vmap(lambda k: pf.init(k, scenario, 256, 8))(keys)
-    kernel = pf.build_kernel()
+    step = pf.build_kernel().step
     keys = jax.random.split(jax.random.key(1), a)
-    team, infos = jax.jit(jax.vmap(kernel, in_axes=(0, 0, None, None, None)))(
+    team, infos = jax.jit(jax.vmap(step, in_axes=(0, 0, None, None, None)))(
         keys, states, scenario, xy[0], y[0])
     assert infos.ess.shape == (a,)
     for i in range(a):
         single = take(states, i)
-        one, _ = jax.jit(kernel)(keys[i], single, scenario, xy[0], y[0])
+        one, _ = jax.jit(step)(keys[i], single, scenario, xy[0], y[0])
         np.testing.assert_allclose(team.belief.log_weights[i], one.belief.log_weights, rtol=1e-5,
                                    atol=1e-5)
 
@@ -312,20 +312,6 @@ def test_unconstrained_roundtrip():
     np.testing.assert_allclose(back.stack(), p.stack(), rtol=1e-4, atol=1e-3)
 
 
-@pytest.mark.parametrize("capacity", [1, 7, 8, 40, 64, 255, 256, 300, 1500])
-def test_prefix_buckets_cover_every_log_size_with_bounded_waste(capacity):
-    buckets = pf.prefix_buckets(capacity)
-    assert list(buckets) == sorted(set(buckets)) and buckets[-1] == capacity
-    for size in range(1, capacity + 1):
-        chosen = next(b for b in buckets if b >= size)  # exists: the last bucket is C
-        # Below C/16 the smallest bucket is the floor; above it the powers of two waste at
-        # most 2x, the eighths of large logs at most 1.5x (plus the rounding to 8 slots).
-        if size > buckets[0]:
-            limit = 1.5 if capacity >= pf.FINE_BUCKETS_FROM and size > capacity // 4 else 2.0
-            assert chosen <= limit * size + 8, (size, chosen)
-    assert (len(buckets) == 9) == (capacity >= pf.FINE_BUCKETS_FROM)
-
-
 @pytest.mark.slow
 def test_filter_options_are_the_one_way_options_travel():
     scenario = linear_scenario(sigma=0.1)
@@ -336,8 +322,7 @@ def test_filter_options_are_the_one_way_options_travel():
     state = pf.init(jax.random.key(0), scenario, 200, 4)
     xy, y = jnp.array([1.0, 0.0]), jnp.array(1.2)
     kernel = pf.build_kernel(opts)
-    step, team_step = kernel
-    assert kernel.team is team_step
+    assert kernel.init is pf.init
     by_options, info = jax.jit(kernel.step)(jax.random.key(1), state, scenario, xy, y)
     assert bool(info.resampled)  # the options (stratified, K = 3) are exercised
     assert int(info.num_mcmc_steps) == 3 * int(info.num_moves)
@@ -359,6 +344,41 @@ def test_filter_options_are_the_one_way_options_travel():
         pf.build_kernel(num_mcmc_stepz=2)
     with pytest.raises(TypeError, match="options"):
         pf.update(jax.random.key(1), state, scenario, xy, y, options={"num_mcmc_steps": 2})
+
+
+def test_deprecated_entry_points_warn_and_still_work():
+    """The entry points that duplicated ``build_kernel(...).step`` / ``.team_step`` and the
+    internals the module used to export keep working for one release, each with a
+    ``DeprecationWarning`` naming what to use instead."""
+    scenario = linear_scenario()
+    state = pf.init(jax.random.key(0), scenario, 16, 4)
+    kernel = pf.build_kernel(ess_threshold=1e-9)
+    xy, y = jnp.array([1.0, 0.0]), jnp.array(0.5)
+    want, _ = jax.jit(kernel.step)(jax.random.key(1), state, scenario, xy, y)
+    with pytest.warns(DeprecationWarning, match=r"kernel\.step"):
+        called, _ = jax.jit(kernel)(jax.random.key(1), state, scenario, xy, y)
+    np.testing.assert_array_equal(called.belief.log_weights, want.belief.log_weights)
+    with pytest.warns(DeprecationWarning, match=r"FilterKernel\.team_step"):
+        assert kernel.team is kernel.team_step
+    with pytest.warns(DeprecationWarning, match=r"kernel\.team_step"):
+        step, team_step = kernel
+    assert step is kernel.step and team_step is kernel.team_step
+    with pytest.warns(DeprecationWarning, match=r"build_kernel\(\.\.\.\)\.team_step"):
+        team = pf.build_team_kernel(ess_threshold=1e-9)
+    add = lambda v: jnp.asarray(v)[None]
+    got, _ = jax.jit(team)(add(jax.random.key(1)), jax.tree.map(add, state), scenario,
+                           xy[None, None], y[None, None], jnp.ones((1, 1), bool))
+    np.testing.assert_allclose(got.belief.log_weights[0], want.belief.log_weights, rtol=1e-6,
+                               atol=1e-6)
+    for name in ("prefix_buckets", "FINE_BUCKETS_FROM", "move_chunk_size", "MOVE_CHUNK",
+                 "as_options"):
+        assert name not in pf.__all__
+        with pytest.warns(DeprecationWarning, match=name):
+            getattr(pf, name)
+    with pytest.warns(DeprecationWarning, match="FilterOptions"):
+        assert pf.as_options(num_mcmc_steps=3) == pf.FilterOptions(num_mcmc_steps=3)
+    with pytest.raises(AttributeError, match="no_such_name"):
+        pf.no_such_name  # noqa: B018
 
 
 @pytest.mark.parametrize(
@@ -511,18 +531,17 @@ def test_vmapped_teams_broadcast_shared_inputs_and_scenarios(x64):
 @pytest.mark.slow
 def test_team_kernel_compacts_moves_without_changing_results(x64):
     """A team moves only the filters that need it, gathered into chunks of
-    ``move_chunk_size(A)``; each filter's result equals the same filters stepped as two teams
+    at most 8; each filter's result equals the same filters stepped as two teams
     of 8 up to float64 reassociation of the differently batched programs."""
     from infomarl.inference import decentralized as dc
 
-    assert pf.move_chunk_size(3) == 3 and pf.move_chunk_size(96) == pf.MOVE_CHUNK
     scenario = plume_scenario()
     a, steps = 16, 6
     lanes = jnp.linspace(95.0, 35.0, a)
     truth = SourceParams(30.0, 55.0, 0.5)
     team = dc.init_team(jax.random.key(0), scenario, a, 128, steps)
     halves = [take(team, s) for s in (slice(0, 8), slice(8, 16))]
-    kernel = jax.jit(pf.build_team_kernel())
+    kernel = jax.jit(pf.build_kernel().team_step)
     moved = 0
     for t in range(steps):
         xy = jnp.stack([lanes, jnp.full(a, 100.0 * (t + 0.5) / steps)], -1)
@@ -579,7 +598,7 @@ def _team_update(scenario, n, num_filters, xy, y, **options):
     states = jax.vmap(lambda k: pf.init(k, scenario, n, 4))(
         jax.random.split(jax.random.key(0), num_filters))
     keys = jax.random.split(jax.random.key(1), num_filters)
-    kernel = jax.jit(pf.build_team_kernel(**options))
+    kernel = jax.jit(pf.build_kernel(**options).team_step)
     return kernel(keys, states, scenario, jnp.broadcast_to(jnp.asarray(xy), (num_filters, 1, 2)),
                   jnp.broadcast_to(jnp.asarray(y), (num_filters, 1)),
                   jnp.ones((num_filters, 1), bool))
@@ -671,11 +690,19 @@ def test_stage_gain_matches_the_exact_kl_along_the_tempered_path(sigma):
 
 # -- the kept log target (FilterState.log_target) ---------------------------------------------
 def _fresh_log_target(scenario, state, factor_fn=None, coeffs=None):
-    """``[N]`` the moves' target at the state's particles, evaluated over its whole log."""
-    z = pf.to_unconstrained(state.belief.particles, scenario.prior)
-    temper = state.log.mask.astype(z.dtype)
-    return jax.vmap(lambda zz: pf._log_target(zz, scenario, state.log, temper,
-                                              factor_fn=factor_fn, factor_coeffs=coeffs))(z)
+    """``[N]`` the moves' target at the state's particles, evaluated over its whole log as
+    ``FilterState.log_target`` defines it: the log prior and the log-Jacobian of the
+    unconstrained space at the particles (mapped there and back, as the moves see them), the
+    log-likelihood of every measurement the log holds, and the fused factor."""
+    prior = scenario.prior
+    params, log_jac = pf.from_unconstrained(
+        pf.to_unconstrained(state.belief.particles, prior), prior)
+    xy, y, mask = state.log.xy, state.log.y, state.log.mask
+    ll = jax.vmap(lambda p: scenario.log_likelihood(p, xy, y, mask=mask))(params)
+    out = prior.log_prob(params) + log_jac + ll
+    if factor_fn is not None:
+        out = out + factor_fn(params, coeffs)
+    return out
 
 
 def _linear_factor(params, coeffs):
@@ -716,6 +743,31 @@ def test_kept_log_target_is_the_log_target_after_moves_overflow_and_factors(
     assert alive.sum() > 100
     np.testing.assert_allclose(np.asarray(state.log_target)[alive], np.asarray(fresh)[alive],
                                rtol=1e-8, atol=1e-8)
+
+
+@pytest.mark.slow
+def test_moves_condition_on_every_held_measurement_of_a_large_log(x64):
+    """A log of 256 slots filled 16 measurements per update, each update resampling and
+    moving (``ess_threshold=1``, one stage): the moves sum only the prefix of the log that
+    holds data, which grows through coarse and fine steps of a large log; after every update
+    the kept target equals the target over the whole log, so no move left out a held
+    measurement (one left out would shift the accepted chains' targets by an O(1)-nat term;
+    1e-8 is float64 reassociation over ~1e2-nat sums)."""
+    scenario = linear_scenario(sigma=0.3)
+    rng = np.random.default_rng(7)
+    t, batch = 256, 16
+    xy = np.stack([rng.uniform(0.5, 2.0, t), rng.uniform(0, 100, t)], -1)
+    y = xy[:, 0] * 1.3 + 0.3 * rng.standard_normal(t)
+    step = jax.jit(pf.build_kernel(ess_threshold=1.0, max_tempering_stages=1,
+                                   num_mcmc_steps=2, max_mcmc_steps=None).step)
+    state = pf.init(jax.random.key(0), scenario, 64, capacity=t)
+    for k in range(0, t, batch):
+        state, info = step(jax.random.key(k), state, scenario, xy[k:k + batch],
+                           y[k:k + batch])
+        assert int(info.num_moves) == 1 and float(info.acceptance_rate) > 0.05
+        np.testing.assert_allclose(state.log_target, _fresh_log_target(scenario, state),
+                                   rtol=1e-8, atol=1e-8)
+    assert int(state.log.count) == t and not bool(info.log_overflow)
 
 
 def test_a_state_without_kept_target_moves_the_same(x64):
