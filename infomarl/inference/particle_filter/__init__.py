@@ -19,7 +19,7 @@ program.
 
 Example:
     >>> import jax
-    >>> from infomarl.experiments.demo import default_scenario
+    >>> from infomarl.plumes.scenarios import default_scenario
     >>> from infomarl.inference import particle_filter as pf
     >>> scenario = default_scenario()
     >>> state = pf.init(jax.random.key(0), scenario, 256, capacity=8)

@@ -46,7 +46,7 @@ def bind(scenario: Scenario, options: FilterOptions | None = None, **kwargs) -> 
 
     Example:
         >>> import jax
-        >>> from infomarl.experiments.demo import default_scenario
+        >>> from infomarl.plumes.scenarios import default_scenario
         >>> pf = bind(default_scenario(), num_mcmc_steps=3)
         >>> state = pf.init(jax.random.key(0), 256, 8)
         >>> state, info = jax.jit(pf.step)(jax.random.key(1), state, [40.0, 50.0], 0.01)

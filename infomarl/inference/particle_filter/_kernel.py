@@ -285,7 +285,7 @@ def build_kernel(options: FilterOptions | None = None, *, factor_fn: Callable | 
 
     Example:
         >>> import jax
-        >>> from infomarl.experiments.demo import default_scenario
+        >>> from infomarl.plumes.scenarios import default_scenario
         >>> kernel = build_kernel(num_mcmc_steps=3)
         >>> state = kernel.init(jax.random.key(0), default_scenario(), 256, 8)
         >>> step = jax.jit(kernel.step)
