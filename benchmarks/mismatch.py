@@ -1,0 +1,177 @@
+"""Model mismatch: the filter believes a Gaussian plume while the world is an intermittent,
+meandering puff plume.
+
+For each of ``MISMATCH_RELEASES`` releases (release ``r`` draws everything from
+``jax.random.fold_in(key(0), r)``): a source uniform in the default scenario's release box
+(``(10, 60) x (20, 80)`` m, ``log_rate`` uniform within 0.5 of the prior mean), and 5 agents'
+worth of readings: 5 positions a second, uniform over the 100 m x 100 m domain, for 300 s
+(1 500 readings). The *world* is :class:`~infomarl.plumes.puff.PuffPlume` with its defaults
+(puffs at 10/s, a 3 m/s wind towards +x whose direction meanders with sd 0.15 rad over 30 s,
+60 s of spin-up), read instantaneously; the *filter* believes ``get_scenario("default")``'s
+plume: the class-C Gaussian plume of the same mean wind (3 m/s towards +x). The puffs' own
+long-time average, ``PuffPlume.mean``, is within a factor 1.8 of that plume's centreline from
+20 to 80 m downwind, so the mismatch is mostly intermittency, not a wrong mean.
+
+Each built-in continuous or binary sensor reads the same concentrations, its parameters set
+from the default scenario's sensor (1 mg/m^3 noise floor, 10 % relative noise):
+``GaussianSensor(1e-3, relative=0.1)``, ``LogNormalSensor(sigma=0.1, floor=1e-3)``,
+``ThresholdSensor(threshold=1e-3)`` (false alarm and miss 1 %). The noise of a reading is the
+sensor's own, so the sensor model is right and only the plume is wrong. A particle filter of
+``MISMATCH_PARTICLES`` (2 048) particles assimilates the 5 readings of each second jointly
+(``build_kernel().step``, one ``lax.scan`` over the 300 s). The control (*matched*) runs the
+same filter on readings drawn from the filter's own model at the same positions with the same
+noise draws.
+
+Reported per sensor and world: the median distance (m) from the posterior mean of (x, y) to
+the source, the median posterior sd (sqrt of the trace of the (x, y) covariance, m), and the
+90 % coverage of the source by two regions of the (x, y) posterior: ``hpd`` the
+highest-density region of a weighted Gaussian kernel density of the particles (the rank rule
+of ``benchmarks/coverage.py``), and ``gaussian`` the ellipse of the weighted mean and
+covariance (chi-square, 2 dof). Over 50 releases a calibrated posterior covers in 90 +- 4 %
+(binomial sd). Also: the fraction of readings above 1 mg/m^3 and the updates the filter
+rejected as outliers.
+
+Run: ``python -m benchmarks mismatch`` or ``python benchmarks/mismatch.py`` (environment:
+``MISMATCH_RELEASES`` (default 50), ``MISMATCH_PARTICLES`` (2048), ``MISMATCH_FIRST`` (first
+release index, 0)). Prints one JSON line, with the per-release figures, so that runs over
+consecutive chunks of releases pool into one. About 1-2 minutes a release on a loaded 2-core
+CPU (six filter runs of 300 joint updates each).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from benchmarks._common import emit
+from benchmarks.coverage import rank_and_cover
+from infomarl.inference import particle_filter as pf
+from infomarl.plumes import (
+    GaussianSensor,
+    LogNormalSensor,
+    Scenario,
+    SourceParams,
+    ThresholdSensor,
+    get_scenario,
+)
+from infomarl.plumes.puff import PuffPlume
+
+NUM_RELEASES = int(os.environ.get("MISMATCH_RELEASES", "50"))
+NUM_PARTICLES = int(os.environ.get("MISMATCH_PARTICLES", "2048"))
+FIRST = int(os.environ.get("MISMATCH_FIRST", "0"))
+SECONDS, AGENTS, SPIN_UP_S = 300, 5, 60.0
+DETECTION = 1e-3  # g/m^3: the default sensor's noise floor
+
+SENSORS = {
+    "gaussian": GaussianSensor(sigma=1e-3, relative=0.1),
+    "lognormal": LogNormalSensor(sigma=0.1, floor=1e-3),
+    "threshold": ThresholdSensor(threshold=1e-3, false_alarm=0.01, miss=0.01),
+}
+
+
+def release(key, named):
+    """The source, positions ``[T, A, 2]`` and the puff world's concentrations ``[T, A]``."""
+    key_src, key_rate, key_xy, key_world = jax.random.split(key, 4)
+    (x_lo, x_hi), (y_lo, y_hi) = named.release_box
+    lo, hi = jnp.asarray([x_lo, y_lo]), jnp.asarray([x_hi, y_hi])
+    xy0 = jax.random.uniform(key_src, (2,), minval=lo, maxval=hi)
+    prior = named.scenario.prior
+    log_rate = prior.log_rate_mean + jax.random.uniform(key_rate, (), minval=-0.5, maxval=0.5)
+    source = SourceParams(xy0[0], xy0[1], log_rate)
+    xy = jax.random.uniform(key_xy, (SECONDS, AGENTS, 2), minval=prior.lo, maxval=prior.hi)
+    world = PuffPlume()
+    puff = world.simulate(key_world, source, xy, spin_up_s=SPIN_UP_S)
+    return source, xy, puff
+
+
+def make_filter(scenario):
+    """``run(key, xy[T, A, 2], y[T, A]) -> (final FilterState, outliers)``, jitted."""
+    step = pf.build_kernel(pf.FilterOptions()).step
+
+    @jax.jit
+    def run(key, xy, y):
+        key_init, key_run = jax.random.split(key)
+        state = pf.init(key_init, scenario, NUM_PARTICLES, SECONDS * AGENTS)
+
+        def body(state, inputs):
+            k, xy_t, y_t = inputs
+            state, info = step(k, state, scenario, xy_t, y_t)
+            return state, info.outlier
+
+        state, outliers = jax.lax.scan(body, state, (jax.random.split(key_run, SECONDS), xy, y))
+        return state, jnp.sum(outliers)
+
+    return run
+
+
+def summarize(belief, source) -> tuple[float, float, bool, bool]:
+    """``(error m, posterior sd m, inside the 90 % HPD region, inside the 90 % ellipse)``."""
+    params = np.asarray(belief.array(), np.float64)
+    w = np.asarray(belief.weights(), np.float64)
+    w = w / w.sum()
+    xy = params[:, :2]
+    truth = np.array([float(source.x), float(source.y)])
+    mean = w @ xy
+    cov = (xy - mean).T @ ((xy - mean) * w[:, None])
+    rank, inside_ellipse = rank_and_cover(xy, w, truth)
+    return float(np.linalg.norm(mean - truth)), float(np.sqrt(np.trace(cov))), rank < 0.9, \
+        bool(inside_ellipse)
+
+
+def main() -> None:
+    named = get_scenario("default")
+    gaussian_plume = named.scenario.plume
+    scenarios = {name: Scenario(gaussian_plume, sensor, named.scenario.prior)
+                 for name, sensor in SENSORS.items()}
+    runs = {name: make_filter(sc) for name, sc in scenarios.items()}
+    draw = jax.jit(lambda key: release(key, named))
+    rows = {(s, w): [] for s in SENSORS for w in ("puff", "matched")}
+    outliers = {(s, w): 0 for s in SENSORS for w in ("puff", "matched")}
+    detected = {"puff": [], "matched": []}
+    start = time.perf_counter()
+    for r in tqdm(range(FIRST, FIRST + NUM_RELEASES), desc="mismatch", unit="release"):
+        key = jax.random.fold_in(jax.random.key(0), r)
+        key_world, key_noise, key_filter = jax.random.split(key, 3)
+        source, xy, puff = draw(key_world)
+        matched = gaussian_plume.concentration(source, xy)
+        detected["puff"].append(float(jnp.mean(puff > DETECTION)))
+        detected["matched"].append(float(jnp.mean(matched > DETECTION)))
+        for name, sensor in SENSORS.items():
+            key_sensor = jax.random.fold_in(key_noise, len(name))
+            for world, conc in (("puff", puff), ("matched", matched)):
+                y = sensor.sample(key_sensor, conc)  # the same noise draws in both worlds
+                state, n_out = runs[name](key_filter, xy, y)
+                rows[(name, world)].append(summarize(state.belief, source))
+                outliers[(name, world)] += int(n_out)
+    wall = time.perf_counter() - start
+    figures = {"releases": NUM_RELEASES, "first": FIRST, "particles": NUM_PARTICLES,
+               "seconds": SECONDS, "agents": AGENTS, "wall_s": wall,
+               "readings_above_1mg_puff": float(np.mean(detected["puff"])),
+               "readings_above_1mg_matched": float(np.mean(detected["matched"])),
+               "coverage_region": "hpd: weighted Gaussian KDE of the particles' (x, y); "
+                                  "gaussian: 90 % ellipse of their mean and covariance"}
+    for (name, world), values in rows.items():
+        err, sd, hpd, ellipse = (np.asarray(v) for v in zip(*values, strict=True))
+        figures[f"{name}_{world}"] = {
+            "median_error_m": float(np.median(err)),
+            "median_posterior_sd_m": float(np.median(sd)),
+            "hpd_coverage_90": float(np.mean(hpd)),
+            "gaussian_coverage_90": float(np.mean(ellipse)),
+            "median_error_over_sd": float(np.median(err / sd)),
+            "outlier_updates": outliers[(name, world)],
+            # per release, in order: to pool runs made in chunks (``MISMATCH_FIRST``)
+            "per_release": {"error_m": np.round(err, 4).tolist(),
+                            "sd_m": np.round(sd, 4).tolist(),
+                            "hpd": hpd.astype(int).tolist(),
+                            "gaussian": ellipse.astype(int).tolist()},
+        }
+    emit("mismatch", figures)
+
+
+if __name__ == "__main__":
+    main()
