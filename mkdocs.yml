@@ -89,6 +89,7 @@ nav:
       - reference/index.md
       - infomarl.plumes: reference/plumes.md
       - infomarl.plumes.otto: reference/plumes.otto.md
+      - infomarl.plumes.puff: reference/plumes.puff.md
       - infomarl.plumes.scenarios: reference/plumes.scenarios.md
       - infomarl.inference: reference/inference.md
       - infomarl.inference.belief: reference/inference.belief.md
