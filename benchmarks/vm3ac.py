@@ -35,6 +35,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -63,6 +64,7 @@ MPE = "MPE_simple_spread_v3"
 MPE_STEPS, MPE_SEEDS = 40_000, 2
 SMAX_STEPS, SMAX_SEEDS, SMAX_EVAL_EVERY, SMAX_EVAL_EPISODES = 200_000, 3, 20_000, 100
 THROUGHPUT_SEEDS, THROUGHPUT_MIXTURES, THROUGHPUT_REPEATS = (1, 4, 8), (2, 4, 8), 3
+SMAX_TP_ROUNDS = 7
 PRESETS_MPE_CHUNK = vm3ac.PRESETS["mpe"]["steps_per_chunk"]
 
 
@@ -423,51 +425,68 @@ def plot_smax(smax: dict, path, peer: dict | None = None) -> None:
     plt.close(fig)
 
 
-def _marginal_update_ms(cfg, env, updates: tuple[int, int]) -> dict:
-    """Env steps/s at ``cfg`` and the wall time of one update measured as the difference of
-    two chunk times (``updates`` per iteration each) over their extra updates: what an update
-    adds to a chunk, env stepping and replay writes cancelled (1 seed)."""
-    lo = _chunk_throughput(dataclasses.replace(cfg, updates_per_step=updates[0]), env, 1)
-    hi = _chunk_throughput(dataclasses.replace(cfg, updates_per_step=updates[1]), env, 1)
-    t_lo, t_hi = (float(np.median(r["chunk_s"])) for r in (lo, hi))
-    extra = (updates[1] - updates[0]) * cfg.steps_per_chunk
-    return {"env_steps_per_s_at_preset": (lo if updates[0] == cfg.updates_per_step
-                                          else hi)["env_steps_per_s"],
-            "ms_per_update": 1e3 * (t_hi - t_lo) / extra,
-            "chunk_s": {str(updates[0]): lo["chunk_s"], str(updates[1]): hi["chunk_s"]}}
+def _smax_throughput(maps=("3m", "2s3z"), runs=SMAX_RUNS, rounds: int = SMAX_TP_ROUNDS) -> dict:
+    """Env steps/s with updates at the ``smax`` preset and the time per update, every learner
+    of ``runs`` on each map (1 seed; learning on from the second chunk).
 
-
-def _smax_throughput(maps=("3m", "2s3z"), runs=SMAX_RUNS, rounds: int = 2) -> dict:
-    """Env steps/s with updates at the ``smax`` preset, and the time per update (the
-    difference of chunks with the preset's updates per iteration and 2 more), MASAC,
-    VM3-AC and MADDPG alternating ``rounds`` times on each map (1 seed; learning on from
-    the second chunk)."""
+    Per learner two trainers are compiled: the preset's ``updates_per_step`` (``u``) and
+    ``u + 2``. Then ``rounds`` rounds each time one chunk of every trainer, in turn and in
+    the same process (the load of a shared CPU changes within minutes, so the learners are
+    compared round by round, not run after run). Reported: env steps/s at the preset from
+    the best chunk, and the time per update as the difference of the best chunk times at
+    ``u + 2`` and ``u`` over the extra updates (env stepping and replay writes cancel; the
+    replay's sampling and the batch's assembly are part of an update), with the per-round
+    figures and ``<name>_over_masac_time_per_update`` (the ratio of the best times, and per
+    round)."""
     from infomarl.experiments.train import make_env
 
-    out = {"rounds": rounds}
+    out = {"rounds": rounds, "load_before": list(os.getloadavg())}
+    start_steps = vm3ac.PRESETS["smax"]["num_envs"] * vm3ac.PRESETS["smax"]["steps_per_chunk"]
     for map_name in maps:
         env = make_env(f"smax:{map_name}")
-        res = {name: [] for name in runs}
-        for _ in range(rounds):
-            for name in runs:
-                cfg = vm3ac.preset("smax", name, total_steps=10**7, buffer_size=50_000,
-                                   learning_starts=vm3ac.PRESETS["smax"]["num_envs"]
-                                   * vm3ac.PRESETS["smax"]["steps_per_chunk"])
-                u = cfg.updates_per_step
-                res[name].append(_marginal_update_ms(cfg, env, (u, u + 2)))
-                print(map_name, name, {k: v for k, v in res[name][-1].items() if k != "chunk_s"},
-                      file=sys.stderr, flush=True)
-        summary = {}
+        chunks, states = {}, {}
         for name in runs:
-            rows = res[name]
-            summary[name] = {"env_steps_per_s": [r["env_steps_per_s_at_preset"] for r in rows],
-                             "ms_per_update": [r["ms_per_update"] for r in rows], "rounds": rows}
+            cfg = vm3ac.preset("smax", name, total_steps=10**7, buffer_size=50_000,
+                               learning_starts=start_steps)
+            for extra in (0, 2):
+                c = dataclasses.replace(cfg, updates_per_step=cfg.updates_per_step + extra)
+                trainer = vm3ac.make_trainer(c, env)
+                chunk = jax.jit(jax.vmap(trainer.chunk))
+                state = jax.jit(jax.vmap(trainer.init))(jax.random.split(jax.random.key(0), 1))
+                for _ in range(2):  # compilation; learning is on from the second chunk
+                    state, m = chunk(state)
+                    jax.block_until_ready(m)
+                chunks[name, extra], states[name, extra] = (chunk, c), state
+        times = {k: [] for k in chunks}
+        for r in range(rounds):
+            order = list(chunks)
+            order = order[r % len(order):] + order[:r % len(order)]
+            for k in order:
+                chunk, c = chunks[k]
+                t1 = time.perf_counter()
+                states[k], m = chunk(states[k])
+                jax.block_until_ready(m)
+                times[k].append(time.perf_counter() - t1)
+        res = {}
         for name in runs:
-            if name != "masac" and "masac" in summary:
-                summary[f"{name}_over_masac_time_per_update"] = [
-                    a / b for a, b in zip(summary[name]["ms_per_update"],
-                                          summary["masac"]["ms_per_update"], strict=True)]
-        out[map_name] = summary
+            chunk_cfg = chunks[name, 0][1]
+            lo, hi = np.asarray(times[name, 0]), np.asarray(times[name, 2])
+            per = 2 * chunk_cfg.steps_per_chunk
+            res[name] = {"env_steps_per_s": chunk_cfg.steps_per_chunk_total / float(lo.min()),
+                         "ms_per_update": 1e3 * float(hi.min() - lo.min()) / per,
+                         "ms_per_update_per_round": (1e3 * (hi - lo) / per).tolist(),
+                         "chunk_s": {"preset": lo.tolist(), "plus_2_updates": hi.tolist()}}
+            print(map_name, name, {k: v for k, v in res[name].items() if k != "chunk_s"},
+                  file=sys.stderr, flush=True)
+        for name in runs:
+            if name != "masac" and "masac" in res:
+                res[f"{name}_over_masac_time_per_update"] = {
+                    "best": res[name]["ms_per_update"] / res["masac"]["ms_per_update"],
+                    "per_round": [a / b for a, b in zip(res[name]["ms_per_update_per_round"],
+                                                        res["masac"]["ms_per_update_per_round"],
+                                                        strict=True)]}
+        out[map_name] = res
+    out["load_after"] = list(os.getloadavg())
     return out
 
 
@@ -497,6 +516,8 @@ def main(argv: list[str] | None = None) -> None:
                              "peer learner run in the same session (JaxMARL's MAPPO), drawn "
                              "on the SMAX figure")
     parser.add_argument("--throughput-maps", default="3m,2s3z")
+    parser.add_argument("--throughput-rounds", type=int, default=SMAX_TP_ROUNDS,
+                        help="smax_throughput: alternating rounds of one chunk per learner")
     args = parser.parse_args(argv or [])
     unknown = set(args.mpe_runs.split(",")) - set(MPE_RUNS)
     if unknown:
@@ -529,7 +550,7 @@ def main(argv: list[str] | None = None) -> None:
         figures["throughput"] = _throughput()
     if "smax_throughput" in parts:
         figures["smax_throughput"] = _smax_throughput(tuple(args.throughput_maps.split(",")),
-                                                      runs)
+                                                      runs, args.throughput_rounds)
     figures["total_s"] = time.perf_counter() - start
     emit("vm3ac", figures)
 

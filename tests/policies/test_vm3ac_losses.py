@@ -254,6 +254,64 @@ def test_shared_mixture_with_own_latent_first_is_the_per_transition_mixture(disc
     np.testing.assert_allclose(h_own, h_full, rtol=1e-5)
 
 
+@pytest.mark.parametrize("cross", ["exact", "score"])
+@pytest.mark.parametrize("bound", ["paper", "marginal"])
+def test_actor_objective_discrete_is_the_loss_and_the_q_loss_at_its_draws(disc, cross, bound):
+    """The learner's one-pass objective (:func:`actor_objective_discrete`, ``fit_q``): it draws
+    the options ``sample_from_noise`` draws from the same noise, its actor part is
+    :func:`actor_loss_discrete` at them, its q part :func:`variational_loss`, its entropies
+    the exact ones, and its gradient with respect to ``(policy, qnets)`` is the pair of the
+    two losses' own gradients (no gradient of the actor's terms reaches ``q``). The same
+    float32 operations on the same inputs, in another grouping: 1e-6 relative on the
+    values, 1e-5 (atol 1e-7) on the gradients."""
+    _, params = disc
+    b = 4
+    obs = jax.random.normal(jax.random.key(11), (b, N, 1))
+    state = obs.reshape(b, -1)
+    z = jax.nn.one_hot(jnp.array([0, 3, 1, 2]), LATENTS)
+    zs, lw = jnp.eye(LATENTS), jnp.full(LATENTS, -math.log(LATENTS))
+    mask = jnp.ones((b, N, A), bool).at[0, 1, 0].set(False).at[2, 0, 2].set(False)
+    noise = jax.random.uniform(jax.random.key(12), (b, N))
+    kw = dict(alpha=0.3, beta=0.7, bound=bound, use_mi=True, cross=cross)
+
+    def objective(policy, qnets):
+        return L.actor_objective_discrete(policy, params.critics, qnets, obs, state, z, zs, lw,
+                                          noise, mask, fit_q=True, **kw)
+
+    (total, aux), (g_pi, g_q) = jax.value_and_grad(objective, argnums=(0, 1), has_aux=True)(
+        params.policy, params.qnets)
+    drawn = jax.vmap(lambda o, zz, e, m: vm3ac.sample_from_noise(params.policy, o, zz, e, m))(
+        obs, z, noise, mask)
+    for a, e in zip(aux.sample, drawn, strict=True):
+        np.testing.assert_array_equal(a, e)
+
+    def actor(policy):
+        return L.actor_loss_discrete(policy, params.critics, params.qnets, obs, state, z, zs,
+                                     lw, drawn.index, mask, **kw)
+
+    def q_loss(qnets):
+        return L.variational_loss(qnets, state, drawn, True)
+
+    a_val, a_grad = jax.value_and_grad(actor)(params.policy)
+    q_val, q_grad = jax.value_and_grad(q_loss)(params.qnets)
+    assert np.isclose(aux.actor_loss, a_val, rtol=1e-6)
+    assert np.isclose(aux.q_loss, q_val, rtol=1e-6)
+    assert np.isclose(total, a_val + q_val, rtol=1e-6)
+    for got, want in ((g_pi, a_grad), (g_q, q_grad)):
+        for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7)
+    ent = jax.vmap(lambda o, zz, m: L.entropy(params.policy.dist(o, zz, m)))(obs, z, mask)
+    np.testing.assert_allclose(aux.entropy, ent, rtol=1e-6)
+    # Without fit_q the q loss is 0 and the objective the actor's loss; fit_q needs the MI.
+    alone, aux0 = L.actor_objective_discrete(params.policy, params.critics, params.qnets, obs,
+                                             state, z, zs, lw, noise, mask, **kw)
+    assert np.isclose(alone, a_val, rtol=1e-6) and float(aux0.q_loss) == 0.0
+    with pytest.raises(ValueError, match="use_mi"):
+        L.actor_objective_discrete(params.policy, params.critics, params.qnets, obs, state, z,
+                                   zs, lw, noise, mask, fit_q=True,
+                                   **{**kw, "use_mi": False})
+
+
 @pytest.mark.parametrize("discrete", [True, False])
 def test_reward_weight_zero_leaves_the_critic_out(disc, cont, discrete):
     """``reward_weight = 0`` (the MI warm-up) is the loss with the critics zeroed, for both

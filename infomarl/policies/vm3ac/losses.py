@@ -24,15 +24,24 @@ space (``tanh`` is a bijection, so the MI is the same in either space).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
 from infomarl.policies.networks import Critic, VariationalQ
-from infomarl.policies.vm3ac.policy import Policy, Sample, gaussian_logpdf, sample_from_noise
+from infomarl.policies.vm3ac.policy import (
+    Policy,
+    Sample,
+    gaussian_logpdf,
+    sample_from_logits,
+    sample_from_noise,
+)
 from infomarl.types import Array
 
 __all__ = ["rest_inputs", "log_q", "policy_entropies", "mi_bound_terms", "soft_target",
-           "critic_loss", "actor_loss_discrete", "cross_log_q_advantages", "actor_loss_continuous",
+           "critic_loss", "actor_loss_discrete", "actor_objective_discrete", "DiscreteActorAux",
+           "cross_log_q_advantages", "actor_loss_continuous",
            "actor_objective_continuous", "variational_loss",
            "temperature_loss", "q_values", "mixture_probs", "discrete_action_mi",
            "discrete_latent_mi", "entropy"]
@@ -239,6 +248,70 @@ def cross_log_q_advantages(qnets: VariationalQ, state: Array, index: Array,
     return jax.lax.stop_gradient(f - baseline)
 
 
+class DiscreteActorAux(NamedTuple):
+    """What :func:`actor_objective_discrete` computes besides its loss (constants).
+
+    Attributes:
+        actor_loss: the actor's loss (:func:`actor_loss_discrete` at the drawn options).
+        q_loss: the variational loss at the drawn joint actions (:func:`variational_loss`;
+            0 unless ``fit_q``).
+        sample: the joint actions drawn from the current policies, leading axis ``B``.
+        entropy: ``[B, N]`` each agent's exact policy entropy at its transition's ``z``.
+    """
+
+    actor_loss: Array
+    q_loss: Array
+    sample: Sample
+    entropy: Array
+
+
+def _discrete_actor_value(policy: Policy, critics: Critic, qnets: VariationalQ, feats: Array,
+                          logits: Array, state: Array, zs: Array, log_w: Array, index: Array,
+                          mask: Array, own_lq: Array, adv: Array, *, alpha, beta: float,
+                          bound: str, use_mi: bool, reward_weight, own: bool,
+                          score: bool) -> Array:
+    """The batch mean of :func:`actor_loss_discrete` from the actors' features ``[B, N, F]``
+    and logits ``[B, N, n]`` at each transition's ``z`` (the one pass both are taken from),
+    with ``own_lq`` and ``adv`` the score-function inputs (``[B, N, n]``, ``[B, N]``; unused
+    unless ``score``)."""
+    def one(f, logits, s, zm, lw, idx, m, adv, own_lq):
+        k = logits.shape[-1]
+        logp = jax.nn.log_softmax(logits)  # [N, K]
+        base = jax.nn.one_hot(idx, k, dtype=jnp.float32)  # [N, K]
+        # min_k Q_k at the joint actions with agent j playing c: [N (j), K (c)].
+        q = jnp.min(jax.vmap(lambda c: c.at_own_options(s, base))(critics), axis=0)
+        value = reward_weight * q - alpha * logp
+        extra = 0.0
+        if use_mi:
+            if score:
+                value = value + beta * own_lq
+                extra = -beta * jnp.sum(adv * jnp.sum(base * logp, axis=-1))
+            else:
+                value = value + beta * _log_q_at_own_options(qnets, s, base, idx)
+            if bound == "paper":
+                value = value - beta * logp
+            else:
+                p = _marginal_probs(policy, f, jnp.exp(logp) if own else None, zm, lw, m)
+                extra = extra - beta * jnp.sum(-_xlogx(p))
+        return -jnp.sum(jnp.exp(logp) * value) + extra
+
+    zs_axis, lw_axis = _in_axes(zs, log_w)
+    return jnp.mean(jax.vmap(one, in_axes=(0, 0, 0, zs_axis, lw_axis, 0, 0, 0, 0))(
+        feats, logits, state, zs, log_w, index, mask, adv, own_lq))
+
+
+def _check_cross(cross: str) -> None:
+    if cross not in ("exact", "score"):
+        raise ValueError(f"unknown `cross` {cross!r}; choose from ('exact', 'score')")
+
+
+def _features_and_logits(policy: Policy, obs: Array, z: Array, mask: Array):
+    """``policy.features`` ``[B, N, F]`` and the logits at each transition's ``z``."""
+    feats = jax.vmap(policy.features)(obs)
+    logits = jax.vmap(policy.dist_from_features)(feats, z, mask)
+    return feats, logits
+
+
 def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, obs: Array,
                         state: Array, z: Array, zs: Array, log_w: Array, index: Array,
                         mask: Array | None, *, alpha, beta: float, bound: str,
@@ -261,7 +334,8 @@ def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, ob
     the score-function term ``- beta sum_j A_j log pi^j(a^j)`` at the sampled options, with
     ``A_j`` from :func:`cross_log_q_advantages`: the same gradient in expectation over the
     sampled actions, without evaluating every ``q^k`` at every ``(j, c)`` (the loss's value
-    differs).
+    differs). The learner calls :func:`actor_objective_discrete` (the same loss, with the
+    options drawn from the logits it differentiates).
 
     Args:
         obs: ``[B, N, obs_dim]``; state: ``[B, state_dim]``; z: ``[B, z_size]``;
@@ -276,33 +350,8 @@ def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, ob
     Raises:
         ValueError: an unknown ``cross``.
     """
-    if cross not in ("exact", "score"):
-        raise ValueError(f"unknown `cross` {cross!r}; choose from ('exact', 'score')")
+    _check_cross(cross)
     score = use_mi and cross == "score"
-
-    def one(o, s, zz, zm, lw, idx, m, adv, own_lq):
-        feats = policy.features(o)  # once, for the sample's latent and every mixture latent
-        logits = policy.dist_from_features(feats, zz, m)
-        k = logits.shape[-1]
-        logp = jax.nn.log_softmax(logits)  # [N, K]
-        base = jax.nn.one_hot(idx, k, dtype=jnp.float32)  # [N, K]
-        # min_k Q_k at the joint actions with agent j playing c: [N (j), K (c)].
-        q = jnp.min(jax.vmap(lambda c: c.at_own_options(s, base))(critics), axis=0)
-        value = reward_weight * q - alpha * logp
-        extra = 0.0
-        if use_mi:
-            if score:
-                value = value + beta * own_lq
-                extra = -beta * jnp.sum(adv * jnp.sum(base * logp, axis=-1))
-            else:
-                value = value + beta * _log_q_at_own_options(qnets, s, base, idx)
-            if bound == "paper":
-                value = value - beta * logp
-            else:
-                p = _marginal_probs(policy, feats, jnp.exp(logp) if own else None, zm, lw, m)
-                extra = extra - beta * jnp.sum(-_xlogx(p))
-        return -jnp.sum(jnp.exp(logp) * value) + extra
-
     if mask is None:
         mask = jnp.ones(index.shape + (policy.actors.action_dim,), bool)
     if score:  # q^j at the sampled joint actions, once: the own term and the weights
@@ -311,9 +360,68 @@ def actor_loss_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, ob
         adv = cross_log_q_advantages(qnets, state, index, mask.shape[-1], own_log_q=own_lq)
     else:
         own_lq = adv = jnp.zeros(index.shape, jnp.float32)
-    zs_axis, lw_axis = _in_axes(zs, log_w)
-    return jnp.mean(jax.vmap(one, in_axes=(0, 0, 0, zs_axis, lw_axis, 0, 0, 0, 0))(
-        obs, state, z, zs, log_w, index, mask, adv, own_lq))
+    feats, logits = _features_and_logits(policy, obs, z, mask)
+    return _discrete_actor_value(policy, critics, qnets, feats, logits, state, zs, log_w,
+                                 index, mask, own_lq, adv, alpha=alpha, beta=beta, bound=bound,
+                                 use_mi=use_mi, reward_weight=reward_weight, own=own,
+                                 score=score)
+
+
+def actor_objective_discrete(policy: Policy, critics: Critic, qnets: VariationalQ, obs: Array,
+                             state: Array, z: Array, zs: Array, log_w: Array, noise: Array,
+                             mask: Array | None, *, alpha, beta: float, bound: str,
+                             use_mi: bool, reward_weight=1.0, own: bool = False,
+                             cross: str = "exact",
+                             fit_q: bool = False) -> tuple[Array, DiscreteActorAux]:
+    """:func:`actor_loss_discrete` at joint options drawn in the same pass, and optionally
+    the variational loss on them: ``(loss, aux)`` for ``jax.value_and_grad(...,
+    has_aux=True)``.
+
+    The actors' features and logits at each transition's ``z`` are computed once: the joint
+    options are drawn from them (:func:`~infomarl.policies.vm3ac.policy.sample_from_logits`
+    with ``noise``, as :func:`~infomarl.policies.vm3ac.policy.sample_from_noise` draws
+    them; the draw is a constant), the loss differentiates them, and ``aux.entropy`` is read
+    off them. With ``fit_q`` the loss is the actor's plus :func:`variational_loss` at the
+    drawn joint actions, and ``q^j``'s log-probabilities there are computed once for both:
+    the actor's terms see them as constants (no gradient reaches ``qnets`` from the actor's
+    part; ``fit_q`` needs ``use_mi``) and the variational loss differentiates them, so the
+    gradient of the sum with respect to ``(policy, qnets)`` is the pair of the two losses'
+    gradients (nothing else depends on the options, which are integers).
+
+    Args:
+        noise: ``[B, N]`` uniform ``(0, 1)`` draws; fit_q: add the variational loss;
+        the others as in :func:`actor_loss_discrete`.
+
+    Returns:
+        ``(actor loss + q loss, DiscreteActorAux)``.
+
+    Raises:
+        ValueError: an unknown ``cross``, or ``fit_q`` without ``use_mi``.
+    """
+    _check_cross(cross)
+    if fit_q and not use_mi:
+        raise ValueError("`fit_q` fits the variational q of the MI bound: it needs `use_mi`")
+    score = use_mi and cross == "score"
+    if mask is None:
+        mask = jnp.ones(noise.shape + (policy.actors.action_dim,), bool)
+    feats, logits = _features_and_logits(policy, obs, z, mask)
+    smp = jax.lax.stop_gradient(sample_from_logits(jax.lax.stop_gradient(logits), noise))
+    index, n = smp.index, mask.shape[-1]
+    q_loss = jnp.zeros(())
+    own_lq = adv = jnp.zeros(index.shape, jnp.float32)
+    if score or fit_q:
+        lq_all = jax.vmap(lambda s, e: _own_log_q(qnets, s, e))(state, smp.enc)  # [B, N, n]
+        if fit_q:
+            q_loss = -jnp.mean(jnp.sum(smp.enc * lq_all, axis=-1))
+        if score:
+            own_lq = jax.lax.stop_gradient(lq_all)
+            adv = cross_log_q_advantages(qnets, state, index, n, own_log_q=own_lq)
+    actor = _discrete_actor_value(policy, critics, jax.lax.stop_gradient(qnets), feats, logits,
+                                  state, zs, log_w, index, mask, own_lq, adv, alpha=alpha,
+                                  beta=beta, bound=bound, use_mi=use_mi,
+                                  reward_weight=reward_weight, own=own, score=score)
+    ent = jax.lax.stop_gradient(entropy(logits))
+    return actor + q_loss, DiscreteActorAux(actor, q_loss, smp, ent)
 
 
 def actor_loss_continuous(policy: Policy, critics: Critic, qnets: VariationalQ, obs: Array,

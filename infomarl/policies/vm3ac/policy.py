@@ -13,7 +13,8 @@ from infomarl.envs.spec import EnvSpec
 from infomarl.policies.networks import Actor
 from infomarl.types import Array, PRNGKey
 
-__all__ = ["Policy", "Sample", "init_policy", "sample_actions", "sample_from_noise", "act",
+__all__ = ["Policy", "Sample", "init_policy", "sample_actions", "sample_from_noise",
+           "sample_from_logits", "act",
            "shared_latent", "draw_latent", "mixture_latents", "stack_frames",
            "EXECUTION_LATENTS", "MASK_LOGIT"]
 
@@ -259,19 +260,26 @@ def sample_from_noise(policy: Policy, obs: Array, z: Array, noise: Array,
     if features is None:
         features = policy.features(obs)
     if policy.discrete:
-        logits = policy.dist_from_features(features, z, mask)
-        logp_all = jax.nn.log_softmax(logits)
-        cdf = jnp.cumsum(jnp.exp(logp_all), axis=-1)
-        index = jnp.minimum(jnp.sum(cdf < noise[:, None] * cdf[:, -1:], axis=-1),
-                            logits.shape[-1] - 1)
-        onehot = jax.nn.one_hot(index, logits.shape[-1], dtype=jnp.float32)
-        logp = jnp.sum(onehot * logp_all, axis=-1)
-        return Sample(index.astype(jnp.int32), onehot, onehot, logp, logp)
+        return sample_from_logits(policy.dist_from_features(features, z, mask), noise)
     mean, log_std = policy.dist_from_features(features, z)
     u = mean + jnp.exp(log_std) * noise
     logp_u = gaussian_logpdf(u, mean, log_std)
     logp = logp_u - tanh_log_det(u)
     return Sample(jnp.zeros(obs.shape[0], jnp.int32), jnp.tanh(u), u, logp, logp_u)
+
+
+def sample_from_logits(logits: Array, noise: Array) -> Sample:
+    """The discrete draw of :func:`sample_from_noise` from its logits ``[..., n]`` (masked
+    actions at ``MASK_LOGIT``) and uniform ``(0, 1)`` draws ``noise [...]`` (inverse CDF);
+    for a learner that already has the logits (the discrete actor loss draws its joint
+    actions from the logits it differentiates)."""
+    logp_all = jax.nn.log_softmax(logits)
+    cdf = jnp.cumsum(jnp.exp(logp_all), axis=-1)
+    index = jnp.minimum(jnp.sum(cdf < noise[..., None] * cdf[..., -1:], axis=-1),
+                        logits.shape[-1] - 1)
+    onehot = jax.nn.one_hot(index, logits.shape[-1], dtype=jnp.float32)
+    logp = jnp.sum(onehot * logp_all, axis=-1)
+    return Sample(index.astype(jnp.int32), onehot, onehot, logp, logp)
 
 
 def sample_actions(key: PRNGKey, policy: Policy, obs: Array, z: Array,

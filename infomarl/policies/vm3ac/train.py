@@ -407,11 +407,17 @@ class _Updater:
         return optax.apply_updates(params.critics, updates), opt_state, loss
 
     def actor_step(self, key, params: Params, opt_state, batch: dict, beta,
-                   reward_weight=1.0):
-        """One actor update: ``(policy, opt_state, loss, entropy [B, N], sample)``;
+                   reward_weight=1.0, q_opt_state=None):
+        """One actor update: ``(policy, opt_state, loss, entropy [B, N], sample, q_fit)``;
         ``reward_weight`` multiplies the critic's value in the objective (0 in the MI
         warm-up). ``sample`` is the batch of joint actions the objective drew from the
-        current policies (a constant), which the variational-q step then fits."""
+        current policies (a constant), which the variational-q step then fits.
+
+        Discrete actions with ``q_opt_state`` (the MI bound on): the first variational-q
+        step is taken here, from the same pass (:func:`~infomarl.policies.vm3ac.losses.
+        actor_objective_discrete` with ``fit_q``: ``q^j`` at the drawn joint actions once,
+        for the actor's score-function terms and for the q loss), and ``q_fit`` is
+        ``(qnets, q_opt_state, q_loss)``; else ``q_fit`` is ``None``."""
         c, spec = self.config, self.spec
         # The warm-up has its own temperature (``mi_warmup_alpha``).
         alpha = (jnp.exp(params.log_alpha) * reward_weight
@@ -422,14 +428,18 @@ class _Updater:
         z, zs, lw = self.latents(key_z, b)
         kw = dict(alpha=alpha, beta=beta, bound=c.mi_bound, use_mi=c.use_mi,
                   reward_weight=reward_weight, own=self.own_first)
+        q_fit = None
         if spec.discrete:
-            cur = self.sample_batch(key_a, params.policy, obs, z, mask)
-            loss, grads = jax.value_and_grad(L.actor_loss_discrete)(
+            fit_q = q_opt_state is not None
+            (_, aux), (grads, q_grads) = jax.value_and_grad(
+                L.actor_objective_discrete, argnums=(0, 2), has_aux=True)(
                 params.policy, params.critics, params.qnets, obs, states, z, zs, lw,
-                cur.index, mask, cross=c.mi_cross_grad, **kw)
-            ent = jax.vmap(lambda o, zz, m: L.entropy(params.policy.dist(o, zz, m)))(
-                obs, z, mask if mask is not None else jnp.ones(
-                    (b, spec.num_agents, spec.action_dim), bool))
+                self.noise(key_a, b), mask, cross=c.mi_cross_grad, fit_q=fit_q, **kw)
+            loss, ent, cur = aux.actor_loss, aux.entropy, aux.sample
+            if fit_q:
+                q_updates, q_opt_state = self.opts.q.update(q_grads, q_opt_state, params.qnets)
+                q_fit = (optax.apply_updates(params.qnets, q_updates), q_opt_state,
+                         aux.q_loss)
         else:
             noise = self.noise(key_a, b)
             (loss, cur), grads = jax.value_and_grad(L.actor_objective_continuous,
@@ -439,7 +449,7 @@ class _Updater:
             ent = -cur.logp
         updates, opt_state = self.opts.actor.update(grads, opt_state, params.policy)
         return (optax.apply_updates(params.policy, updates), opt_state, loss, ent,
-                jax.lax.stop_gradient(cur))
+                jax.lax.stop_gradient(cur), q_fit)
 
     def q_step(self, key, params: Params, opt_state, batch: dict, sample=None):
         """One variational-q update on joint samples of the current policies (``sample``, or
@@ -501,14 +511,19 @@ class _Updater:
 
         def actor_part(args):
             params, opt = args
-            policy, a_opt, a_loss, ent, drawn = self.actor_step(
-                key_actor, params, opt.actor, batch, actor_beta, reward_weight)
+            fused = c.use_mi and self.spec.discrete  # the first q step in the actor's pass
+            policy, a_opt, a_loss, ent, drawn, q_fit = self.actor_step(
+                key_actor, params, opt.actor, batch, actor_beta, reward_weight,
+                opt.q if fused else None)
             if c.use_mi:
                 q_opt, qnets = opt.q, params.qnets
                 # q refit faster than the actor: the first step on the joint actions the actor
                 # step drew (from the same, not yet updated, policies), further ones on fresh
                 # draws.
                 for i, k in enumerate(jax.random.split(key_q, c.q_steps)):
+                    if i == 0 and fused:
+                        qnets, q_opt, q_loss = q_fit
+                        continue
                     qnets, q_opt, q_loss = self.q_step(
                         k, eqx.tree_at(lambda p: p.qnets, params, qnets), q_opt, batch,
                         drawn if i == 0 else None)
