@@ -25,6 +25,34 @@
   bound) with the concat and bilinear actors at mixture sizes ``THROUGHPUT_MIXTURES``, each with
   its ratio to MASAC's time per update at the same number of seeds.
 
+- **SMAX throughput** (``smax_throughput``): env steps/s with updates at the ``smax`` preset
+  (64 envs, one update per iteration, batch 256) and ms per update from chunk differences,
+  the learners alternating round by round; **SMAX update** (``smax_update``): the update alone
+  on a fixed batch, ms per update, XLA FLOPs, and the time over MASAC's, with variants that
+  split VM3-AC's extra cost (latent only, MI bound only, and two cheaper presets that are not
+  the preset: ``q_hidden=(16, 16)``, 2 latent values).
+
+  Measured (2-core CPU shared with training runs, load 6-9; base = a88a6c4, new = the
+  one-pass discrete actor step; both checkouts alternating in one process, best of 5 rounds,
+  ``python -m benchmarks.vm3ac --parts smax_update`` and ``--parts smax_throughput`` give
+  the same quantities for one checkout). Update alone, ms per update and seed:
+
+  ========  ==============  ==============  =====================
+  map       MASAC           VM3-AC          VM3-AC / MASAC
+  ========  ==============  ==============  =====================
+  3m        3.83 -> 3.08    5.72 -> 4.72    1.49 -> 1.54 (rounds 1.54-1.62)
+  2s3z      9.25 -> 7.98    14.04 -> 12.62  1.52 -> 1.58 (rounds 1.44-1.58)
+  ========  ==============  ==============  =====================
+
+  (XLA: 3m 107 / 146 MFLOP per update, 1.36x; 2s3z 197 / 289 MFLOP, 1.47x; the time ratio
+  follows the FLOP ratio.) Env steps/s with updates at the preset, best of 6 alternating
+  chunks (load 6.0-6.6): 3m MASAC 3 883 -> 4 676, VM3-AC 3 680 -> 3 999; 2s3z MASAC
+  1 975 -> 1 999, VM3-AC 1 647 -> 1 846 (a chunk is mostly the 64 SMAX envs' steps: 1 600
+  env steps with 25 updates). The chunk-difference time per update is too noisy at this
+  load to give a ratio (per round 0.8x-6.6x): the update-alone figures are the comparison.
+  Update alone at 2s3z (new, load 7.4), over MASAC: latent only 1.09x, MI bound without a
+  latent 1.24x, both (the preset) 1.49x; ``q_hidden=(16, 16)`` 1.38x, 2 latents 1.36x.
+
 ``python -m benchmarks.vm3ac [--parts matrix,mpe,smax,throughput]`` prints one JSON line
 (``python -m benchmarks vm3ac`` runs every part).
 """
@@ -425,6 +453,95 @@ def plot_smax(smax: dict, path, peer: dict | None = None) -> None:
     plt.close(fig)
 
 
+SMAX_UPDATE_VARIANTS = {
+    "masac": ("masac", {}),
+    "vm3ac": ("vm3ac", {}),
+    "vm3ac_latent_only": ("vm3ac", {"beta_mi": 0.0}),  # the bilinear latent, no MI bound
+    "vm3ac_mi_only": ("vm3ac", {"latent": "gaussian", "latent_dim": 0}),  # q and bound, no z
+    "vm3ac_q16": ("vm3ac", {"q_hidden": (16, 16)}),  # preset alternatives, not the preset
+    "vm3ac_2_latents": ("vm3ac", {"num_latents": 2}),
+}
+
+
+def _random_batch(key, spec, b: int) -> dict:
+    """A replay batch of the ``smax`` preset's layout (``b`` transitions, about 60 % of the
+    actions legal, the no-op always): the update's cost depends on the shapes only."""
+    n, a = spec.num_agents, spec.action_dim
+    ks = jax.random.split(key, 8)
+    mask, nmask = ((jax.random.uniform(k, (b, n, a)) < 0.6).at[..., 1].set(True)
+                   for k in ks[:2])
+    action = jax.random.categorical(ks[2], jnp.where(mask, 0.0, -1e9)).astype(jnp.int32)
+    return {"obs": jax.random.normal(ks[3], (b, n, spec.obs_dim)),
+            "next_obs": jax.random.normal(ks[4], (b, n, spec.obs_dim)),
+            "state": jax.random.normal(ks[5], (b, spec.state_dim)),
+            "next_state": jax.random.normal(ks[6], (b, spec.state_dim)),
+            "action": action, "reward": jax.random.normal(ks[7], (b,)),
+            "discount": jnp.full((b,), 0.97), "terminated": jnp.zeros((b,)), "mask": mask,
+            "next_mask": nmask}
+
+
+def _smax_update(maps=("3m", "2s3z"), variants=tuple(SMAX_UPDATE_VARIANTS), rounds: int = 5,
+                 reps: int = 10) -> dict:
+    """The gradient update alone at the ``smax`` preset (critic, actor, variational q and
+    temperature steps on one fixed batch, ``reps`` updates per jitted call, no env and no
+    replay): ms per update (best of 2 calls per round, the variants alternating in each of
+    ``rounds`` rounds), XLA's FLOP count of one update, and each variant's time over
+    MASAC's, per round and best over best. The variants split VM3-AC's extra cost between
+    its latent (bilinear actor, mixture) and its MI bound (variational q)."""
+    from infomarl.envs.spec import vectorize
+    from infomarl.experiments.train import make_env
+    from infomarl.policies.vm3ac import train as vm3ac_train
+
+    out = {"rounds": rounds, "updates_per_call": reps, "load_before": list(os.getloadavg())}
+    for map_name in maps:
+        spec = vectorize(make_env(f"smax:{map_name}"), 1).spec
+        fns = {}
+        for name in variants:
+            algorithm, extra = SMAX_UPDATE_VARIANTS[name]
+            cfg = vm3ac.preset("smax", algorithm, **extra)
+            upd = vm3ac_train._Updater(cfg, spec, vm3ac_train.Optimizers.build(cfg))
+            params = vm3ac_train.init_params(jax.random.key(0), cfg, spec)
+            opt = upd.opts.init(params)
+            batch = _random_batch(jax.random.key(1), spec, cfg.batch_size)
+
+            def one(p, o, k, upd=upd, batch=batch):
+                return upd.update(k, p, o, batch, True, 0.5)
+
+            def many(p, o, key, one=one):
+                def body(carry, key_u):
+                    p, o, _ = one(*carry, key_u)
+                    return (p, o), None
+                return jax.lax.scan(body, (p, o), jax.random.split(key, reps))[0]
+
+            cost = jax.jit(one).lower(params, opt, jax.random.key(2)).compile().cost_analysis()
+            cost = cost[0] if isinstance(cost, list) else cost
+            run = jax.jit(many)
+            jax.block_until_ready(run(params, opt, jax.random.key(3)))
+            fns[name] = (run, params, opt, float(cost["flops"]))
+        times = {name: [] for name in fns}
+        for _ in range(rounds):
+            for name, (run, params, opt, _) in fns.items():
+                best = math.inf
+                for _ in range(2):
+                    t1 = time.perf_counter()
+                    jax.block_until_ready(run(params, opt, jax.random.key(4)))
+                    best = min(best, time.perf_counter() - t1)
+                times[name].append(1e3 * best / reps)
+        res = {name: {"ms_per_update": min(t), "ms_per_update_per_round": t,
+                      "mflop_per_update": fns[name][3] / 1e6} for name, t in times.items()}
+        if "masac" in res:
+            ref = times["masac"]
+            for name in res:
+                res[name]["over_masac_best"] = min(times[name]) / min(ref)
+                res[name]["over_masac_per_round"] = [a / b for a, b in zip(times[name], ref,
+                                                                           strict=True)]
+        print(map_name, {k: round(v["ms_per_update"], 2) for k, v in res.items()},
+              file=sys.stderr, flush=True)
+        out[map_name] = res
+    out["load_after"] = list(os.getloadavg())
+    return out
+
+
 def _smax_throughput(maps=("3m", "2s3z"), runs=SMAX_RUNS, rounds: int = SMAX_TP_ROUNDS) -> dict:
     """Env steps/s with updates at the ``smax`` preset and the time per update, every learner
     of ``runs`` on each map (1 seed; learning on from the second chunk).
@@ -493,7 +610,8 @@ def _smax_throughput(maps=("3m", "2s3z"), runs=SMAX_RUNS, rounds: int = SMAX_TP_
 def main(argv: list[str] | None = None) -> None:
     global MPE_STEPS, MPE_SEEDS
     parser = argparse.ArgumentParser(prog="python -m benchmarks.vm3ac")
-    parser.add_argument("--parts", default="matrix,mpe,smax,throughput,smax_throughput")
+    parser.add_argument("--parts",
+                        default="matrix,mpe,smax,throughput,smax_throughput,smax_update")
     parser.add_argument("--mpe-steps", type=int, default=MPE_STEPS)
     parser.add_argument("--mpe-seeds", type=int, default=MPE_SEEDS)
     parser.add_argument("--mpe-runs", default=",".join(MPE_DEFAULT_RUNS),
@@ -551,6 +669,8 @@ def main(argv: list[str] | None = None) -> None:
     if "smax_throughput" in parts:
         figures["smax_throughput"] = _smax_throughput(tuple(args.throughput_maps.split(",")),
                                                       runs, args.throughput_rounds)
+    if "smax_update" in parts:
+        figures["smax_update"] = _smax_update(tuple(args.throughput_maps.split(",")))
     figures["total_s"] = time.perf_counter() - start
     emit("vm3ac", figures)
 

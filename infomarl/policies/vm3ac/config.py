@@ -453,7 +453,8 @@ VM3AC_EXTRAS: dict[str, dict] = {
                 latent_input="bilinear"),
     # Four latent values, the bilinear actor (the mixture's logits from one trunk pass), a
     # narrow q, and the score-function estimate of the other agents' q terms: the update
-    # within 1.5x MASAC's time on 2s3z (docs/benchmarks.md).
+    # alone about 1.5x MASAC's time on 2s3z and 3m (1.47x / 1.36x its FLOPs; figures in
+    # benchmarks/vm3ac.py).
     "smax": dict(beta_mi=0.05, latent="categorical", num_latents=4, latent_input="bilinear",
                  q_hidden=(32, 32), mi_cross_grad="score"),
 }
