@@ -25,6 +25,34 @@
   bound) with the concat and bilinear actors at mixture sizes ``THROUGHPUT_MIXTURES``, each with
   its ratio to MASAC's time per update at the same number of seeds.
 
+- **SMAX throughput** (``smax_throughput``): env steps/s with updates at the ``smax`` preset
+  (64 envs, one update per iteration, batch 256) and ms per update from chunk differences,
+  the learners alternating round by round; **SMAX update** (``smax_update``): the update alone
+  on a fixed batch, ms per update, XLA FLOPs, and the time over MASAC's, with variants that
+  split VM3-AC's extra cost (latent only, MI bound only, and two cheaper presets that are not
+  the preset: ``q_hidden=(16, 16)``, 2 latent values).
+
+  Measured (2-core CPU shared with training runs, load 6-9; base = a88a6c4, new = the
+  one-pass discrete actor step; both checkouts alternating in one process, best of 5 rounds,
+  ``python -m benchmarks.vm3ac --parts smax_update`` and ``--parts smax_throughput`` give
+  the same quantities for one checkout). Update alone, ms per update and seed:
+
+  ========  ==============  ==============  =====================
+  map       MASAC           VM3-AC          VM3-AC / MASAC
+  ========  ==============  ==============  =====================
+  3m        3.83 -> 3.08    5.72 -> 4.72    1.49 -> 1.54 (rounds 1.54-1.62)
+  2s3z      9.25 -> 7.98    14.04 -> 12.62  1.52 -> 1.58 (rounds 1.44-1.58)
+  ========  ==============  ==============  =====================
+
+  (XLA: 3m 107 / 146 MFLOP per update, 1.36x; 2s3z 197 / 289 MFLOP, 1.47x; the time ratio
+  follows the FLOP ratio.) Env steps/s with updates at the preset, best of 6 alternating
+  chunks (load 6.0-6.6): 3m MASAC 3 883 -> 4 676, VM3-AC 3 680 -> 3 999; 2s3z MASAC
+  1 975 -> 1 999, VM3-AC 1 647 -> 1 846 (a chunk is mostly the 64 SMAX envs' steps: 1 600
+  env steps with 25 updates). The chunk-difference time per update is too noisy at this
+  load to give a ratio (per round 0.8x-6.6x): the update-alone figures are the comparison.
+  Update alone at 2s3z (new, load 7.4), over MASAC: latent only 1.09x, MI bound without a
+  latent 1.24x, both (the preset) 1.49x; ``q_hidden=(16, 16)`` 1.38x, 2 latents 1.36x.
+
 ``python -m benchmarks.vm3ac [--parts matrix,mpe,smax,throughput]`` prints one JSON line
 (``python -m benchmarks vm3ac`` runs every part).
 """
@@ -35,6 +63,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -63,6 +92,7 @@ MPE = "MPE_simple_spread_v3"
 MPE_STEPS, MPE_SEEDS = 40_000, 2
 SMAX_STEPS, SMAX_SEEDS, SMAX_EVAL_EVERY, SMAX_EVAL_EPISODES = 200_000, 3, 20_000, 100
 THROUGHPUT_SEEDS, THROUGHPUT_MIXTURES, THROUGHPUT_REPEATS = (1, 4, 8), (2, 4, 8), 3
+SMAX_TP_ROUNDS = 7
 PRESETS_MPE_CHUNK = vm3ac.PRESETS["mpe"]["steps_per_chunk"]
 
 
@@ -423,58 +453,165 @@ def plot_smax(smax: dict, path, peer: dict | None = None) -> None:
     plt.close(fig)
 
 
-def _marginal_update_ms(cfg, env, updates: tuple[int, int]) -> dict:
-    """Env steps/s at ``cfg`` and the wall time of one update measured as the difference of
-    two chunk times (``updates`` per iteration each) over their extra updates: what an update
-    adds to a chunk, env stepping and replay writes cancelled (1 seed)."""
-    lo = _chunk_throughput(dataclasses.replace(cfg, updates_per_step=updates[0]), env, 1)
-    hi = _chunk_throughput(dataclasses.replace(cfg, updates_per_step=updates[1]), env, 1)
-    t_lo, t_hi = (float(np.median(r["chunk_s"])) for r in (lo, hi))
-    extra = (updates[1] - updates[0]) * cfg.steps_per_chunk
-    return {"env_steps_per_s_at_preset": (lo if updates[0] == cfg.updates_per_step
-                                          else hi)["env_steps_per_s"],
-            "ms_per_update": 1e3 * (t_hi - t_lo) / extra,
-            "chunk_s": {str(updates[0]): lo["chunk_s"], str(updates[1]): hi["chunk_s"]}}
+SMAX_UPDATE_VARIANTS = {
+    "masac": ("masac", {}),
+    "vm3ac": ("vm3ac", {}),
+    "vm3ac_latent_only": ("vm3ac", {"beta_mi": 0.0}),  # the bilinear latent, no MI bound
+    "vm3ac_mi_only": ("vm3ac", {"latent": "gaussian", "latent_dim": 0}),  # q and bound, no z
+    "vm3ac_q16": ("vm3ac", {"q_hidden": (16, 16)}),  # preset alternatives, not the preset
+    "vm3ac_2_latents": ("vm3ac", {"num_latents": 2}),
+}
 
 
-def _smax_throughput(maps=("3m", "2s3z"), runs=SMAX_RUNS, rounds: int = 2) -> dict:
-    """Env steps/s with updates at the ``smax`` preset, and the time per update (the
-    difference of chunks with the preset's updates per iteration and 2 more), MASAC,
-    VM3-AC and MADDPG alternating ``rounds`` times on each map (1 seed; learning on from
-    the second chunk)."""
+def _random_batch(key, spec, b: int) -> dict:
+    """A replay batch of the ``smax`` preset's layout (``b`` transitions, about 60 % of the
+    actions legal, the no-op always): the update's cost depends on the shapes only."""
+    n, a = spec.num_agents, spec.action_dim
+    ks = jax.random.split(key, 8)
+    mask, nmask = ((jax.random.uniform(k, (b, n, a)) < 0.6).at[..., 1].set(True)
+                   for k in ks[:2])
+    action = jax.random.categorical(ks[2], jnp.where(mask, 0.0, -1e9)).astype(jnp.int32)
+    return {"obs": jax.random.normal(ks[3], (b, n, spec.obs_dim)),
+            "next_obs": jax.random.normal(ks[4], (b, n, spec.obs_dim)),
+            "state": jax.random.normal(ks[5], (b, spec.state_dim)),
+            "next_state": jax.random.normal(ks[6], (b, spec.state_dim)),
+            "action": action, "reward": jax.random.normal(ks[7], (b,)),
+            "discount": jnp.full((b,), 0.97), "terminated": jnp.zeros((b,)), "mask": mask,
+            "next_mask": nmask}
+
+
+def _smax_update(maps=("3m", "2s3z"), variants=tuple(SMAX_UPDATE_VARIANTS), rounds: int = 5,
+                 reps: int = 10) -> dict:
+    """The gradient update alone at the ``smax`` preset (critic, actor, variational q and
+    temperature steps on one fixed batch, ``reps`` updates per jitted call, no env and no
+    replay): ms per update (best of 2 calls per round, the variants alternating in each of
+    ``rounds`` rounds), XLA's FLOP count of one update, and each variant's time over
+    MASAC's, per round and best over best. The variants split VM3-AC's extra cost between
+    its latent (bilinear actor, mixture) and its MI bound (variational q)."""
+    from infomarl.envs.spec import vectorize
+    from infomarl.experiments.train import make_env
+    from infomarl.policies.vm3ac import train as vm3ac_train
+
+    out = {"rounds": rounds, "updates_per_call": reps, "load_before": list(os.getloadavg())}
+    for map_name in maps:
+        spec = vectorize(make_env(f"smax:{map_name}"), 1).spec
+        fns = {}
+        for name in variants:
+            algorithm, extra = SMAX_UPDATE_VARIANTS[name]
+            cfg = vm3ac.preset("smax", algorithm, **extra)
+            upd = vm3ac_train._Updater(cfg, spec, vm3ac_train.Optimizers.build(cfg))
+            params = vm3ac_train.init_params(jax.random.key(0), cfg, spec)
+            opt = upd.opts.init(params)
+            batch = _random_batch(jax.random.key(1), spec, cfg.batch_size)
+
+            def one(p, o, k, upd=upd, batch=batch):
+                return upd.update(k, p, o, batch, True, 0.5)
+
+            def many(p, o, key, one=one):
+                def body(carry, key_u):
+                    p, o, _ = one(*carry, key_u)
+                    return (p, o), None
+                return jax.lax.scan(body, (p, o), jax.random.split(key, reps))[0]
+
+            cost = jax.jit(one).lower(params, opt, jax.random.key(2)).compile().cost_analysis()
+            cost = cost[0] if isinstance(cost, list) else cost
+            run = jax.jit(many)
+            jax.block_until_ready(run(params, opt, jax.random.key(3)))
+            fns[name] = (run, params, opt, float(cost["flops"]))
+        times = {name: [] for name in fns}
+        for _ in range(rounds):
+            for name, (run, params, opt, _) in fns.items():
+                best = math.inf
+                for _ in range(2):
+                    t1 = time.perf_counter()
+                    jax.block_until_ready(run(params, opt, jax.random.key(4)))
+                    best = min(best, time.perf_counter() - t1)
+                times[name].append(1e3 * best / reps)
+        res = {name: {"ms_per_update": min(t), "ms_per_update_per_round": t,
+                      "mflop_per_update": fns[name][3] / 1e6} for name, t in times.items()}
+        if "masac" in res:
+            ref = times["masac"]
+            for name in res:
+                res[name]["over_masac_best"] = min(times[name]) / min(ref)
+                res[name]["over_masac_per_round"] = [a / b for a, b in zip(times[name], ref,
+                                                                           strict=True)]
+        print(map_name, {k: round(v["ms_per_update"], 2) for k, v in res.items()},
+              file=sys.stderr, flush=True)
+        out[map_name] = res
+    out["load_after"] = list(os.getloadavg())
+    return out
+
+
+def _smax_throughput(maps=("3m", "2s3z"), runs=SMAX_RUNS, rounds: int = SMAX_TP_ROUNDS) -> dict:
+    """Env steps/s with updates at the ``smax`` preset and the time per update, every learner
+    of ``runs`` on each map (1 seed; learning on from the second chunk).
+
+    Per learner two trainers are compiled: the preset's ``updates_per_step`` (``u``) and
+    ``u + 2``. Then ``rounds`` rounds each time one chunk of every trainer, in turn and in
+    the same process (the load of a shared CPU changes within minutes, so the learners are
+    compared round by round, not run after run). Reported: env steps/s at the preset from
+    the best chunk, and the time per update as the difference of the best chunk times at
+    ``u + 2`` and ``u`` over the extra updates (env stepping and replay writes cancel; the
+    replay's sampling and the batch's assembly are part of an update), with the per-round
+    figures and ``<name>_over_masac_time_per_update`` (the ratio of the best times, and per
+    round)."""
     from infomarl.experiments.train import make_env
 
-    out = {"rounds": rounds}
+    out = {"rounds": rounds, "load_before": list(os.getloadavg())}
+    start_steps = vm3ac.PRESETS["smax"]["num_envs"] * vm3ac.PRESETS["smax"]["steps_per_chunk"]
     for map_name in maps:
         env = make_env(f"smax:{map_name}")
-        res = {name: [] for name in runs}
-        for _ in range(rounds):
-            for name in runs:
-                cfg = vm3ac.preset("smax", name, total_steps=10**7, buffer_size=50_000,
-                                   learning_starts=vm3ac.PRESETS["smax"]["num_envs"]
-                                   * vm3ac.PRESETS["smax"]["steps_per_chunk"])
-                u = cfg.updates_per_step
-                res[name].append(_marginal_update_ms(cfg, env, (u, u + 2)))
-                print(map_name, name, {k: v for k, v in res[name][-1].items() if k != "chunk_s"},
-                      file=sys.stderr, flush=True)
-        summary = {}
+        chunks, states = {}, {}
         for name in runs:
-            rows = res[name]
-            summary[name] = {"env_steps_per_s": [r["env_steps_per_s_at_preset"] for r in rows],
-                             "ms_per_update": [r["ms_per_update"] for r in rows], "rounds": rows}
+            cfg = vm3ac.preset("smax", name, total_steps=10**7, buffer_size=50_000,
+                               learning_starts=start_steps)
+            for extra in (0, 2):
+                c = dataclasses.replace(cfg, updates_per_step=cfg.updates_per_step + extra)
+                trainer = vm3ac.make_trainer(c, env)
+                chunk = jax.jit(jax.vmap(trainer.chunk))
+                state = jax.jit(jax.vmap(trainer.init))(jax.random.split(jax.random.key(0), 1))
+                for _ in range(2):  # compilation; learning is on from the second chunk
+                    state, m = chunk(state)
+                    jax.block_until_ready(m)
+                chunks[name, extra], states[name, extra] = (chunk, c), state
+        times = {k: [] for k in chunks}
+        for r in range(rounds):
+            order = list(chunks)
+            order = order[r % len(order):] + order[:r % len(order)]
+            for k in order:
+                chunk, c = chunks[k]
+                t1 = time.perf_counter()
+                states[k], m = chunk(states[k])
+                jax.block_until_ready(m)
+                times[k].append(time.perf_counter() - t1)
+        res = {}
         for name in runs:
-            if name != "masac" and "masac" in summary:
-                summary[f"{name}_over_masac_time_per_update"] = [
-                    a / b for a, b in zip(summary[name]["ms_per_update"],
-                                          summary["masac"]["ms_per_update"], strict=True)]
-        out[map_name] = summary
+            chunk_cfg = chunks[name, 0][1]
+            lo, hi = np.asarray(times[name, 0]), np.asarray(times[name, 2])
+            per = 2 * chunk_cfg.steps_per_chunk
+            res[name] = {"env_steps_per_s": chunk_cfg.steps_per_chunk_total / float(lo.min()),
+                         "ms_per_update": 1e3 * float(hi.min() - lo.min()) / per,
+                         "ms_per_update_per_round": (1e3 * (hi - lo) / per).tolist(),
+                         "chunk_s": {"preset": lo.tolist(), "plus_2_updates": hi.tolist()}}
+            print(map_name, name, {k: v for k, v in res[name].items() if k != "chunk_s"},
+                  file=sys.stderr, flush=True)
+        for name in runs:
+            if name != "masac" and "masac" in res:
+                res[f"{name}_over_masac_time_per_update"] = {
+                    "best": res[name]["ms_per_update"] / res["masac"]["ms_per_update"],
+                    "per_round": [a / b for a, b in zip(res[name]["ms_per_update_per_round"],
+                                                        res["masac"]["ms_per_update_per_round"],
+                                                        strict=True)]}
+        out[map_name] = res
+    out["load_after"] = list(os.getloadavg())
     return out
 
 
 def main(argv: list[str] | None = None) -> None:
     global MPE_STEPS, MPE_SEEDS
     parser = argparse.ArgumentParser(prog="python -m benchmarks.vm3ac")
-    parser.add_argument("--parts", default="matrix,mpe,smax,throughput,smax_throughput")
+    parser.add_argument("--parts",
+                        default="matrix,mpe,smax,throughput,smax_throughput,smax_update")
     parser.add_argument("--mpe-steps", type=int, default=MPE_STEPS)
     parser.add_argument("--mpe-seeds", type=int, default=MPE_SEEDS)
     parser.add_argument("--mpe-runs", default=",".join(MPE_DEFAULT_RUNS),
@@ -497,6 +634,8 @@ def main(argv: list[str] | None = None) -> None:
                              "peer learner run in the same session (JaxMARL's MAPPO), drawn "
                              "on the SMAX figure")
     parser.add_argument("--throughput-maps", default="3m,2s3z")
+    parser.add_argument("--throughput-rounds", type=int, default=SMAX_TP_ROUNDS,
+                        help="smax_throughput: alternating rounds of one chunk per learner")
     args = parser.parse_args(argv or [])
     unknown = set(args.mpe_runs.split(",")) - set(MPE_RUNS)
     if unknown:
@@ -529,7 +668,9 @@ def main(argv: list[str] | None = None) -> None:
         figures["throughput"] = _throughput()
     if "smax_throughput" in parts:
         figures["smax_throughput"] = _smax_throughput(tuple(args.throughput_maps.split(",")),
-                                                      runs)
+                                                      runs, args.throughput_rounds)
+    if "smax_update" in parts:
+        figures["smax_update"] = _smax_update(tuple(args.throughput_maps.split(",")))
     figures["total_s"] = time.perf_counter() - start
     emit("vm3ac", figures)
 
