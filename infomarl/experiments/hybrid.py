@@ -195,10 +195,9 @@ def make_hybrid_env(task: HybridTask | str = "paper", scenario: str | None = Non
 def hybrid_learner_config(algo: str, env: HybridPlumeSearch, total_steps: int,
                           overrides: dict | None = None):
     """The learner preset for the hybrid layer: 16 envs in parallel (their filters step as
-    one team), a chunk per episode, ``gamma`` 1 over the decisions (the episodes end after a
-    fixed number of decisions and the evaluation does not discount: with ``gamma < 1`` the
-    telescoped error term pays more for an early drop of the error than for the same drop
-    late, which rewards talking early for the same final error), a buffer of 10^5
+    one team), a chunk per episode, ``gamma`` 0.97 over the decisions (``{"gamma": 1.0}``
+    makes the return exactly the evaluation's undiscounted objective; at equal budgets it
+    learned no better, see the benchmarks page), a buffer of 10^5
     decisions, the critic faster than the actor; then ``overrides`` (``VM3ACConfig`` fields).
     Only ``total_steps`` depends on the run's length, so a run can resume longer.
 
@@ -213,7 +212,7 @@ def hybrid_learner_config(algo: str, env: HybridPlumeSearch, total_steps: int,
     cfg = {"total_steps": int(total_steps), "num_envs": num_envs,
            "steps_per_chunk": env.num_macro_steps, "buffer_size": 100_000,
            "batch_size": 128, "learning_starts": 1024,
-           "gamma": 1.0, "actor_lr": 3e-4, "critic_lr": 1e-3, "hidden": (64, 64),
+           "gamma": 0.97, "actor_lr": 3e-4, "critic_lr": 1e-3, "hidden": (64, 64),
            "updates_per_step": 4}
     cfg.update(overrides or {})
     if "hidden" in cfg:
