@@ -346,6 +346,7 @@ def test_filter_options_are_the_one_way_options_travel():
         pf.update(jax.random.key(1), state, scenario, xy, y, options={"num_mcmc_steps": 2})
 
 
+@pytest.mark.slow  # compiles a filter of its own: tens of seconds on 2 cores
 def test_deprecated_entry_points_warn_and_still_work():
     """The entry points that duplicated ``build_kernel(...).step`` / ``.team_step`` and the
     internals the module used to export keep working for one release, each with a

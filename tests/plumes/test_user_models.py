@@ -154,6 +154,7 @@ def test_the_default_tables_reproduce_a_built_in_sensor(key):
                                atol=1e-6)
 
 
+@pytest.mark.slow  # compiles a filter of its own: tens of seconds on 2 cores
 def test_a_user_plume_drives_the_filter_with_a_built_in_sensor():
     # The blob with PoissonSensor counts: the filter must end near the truth as well.
     scenario = Scenario(DriftingBlob(), PoissonSensor(dt=5.0), PRIOR)

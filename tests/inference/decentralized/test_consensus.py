@@ -18,6 +18,7 @@ from tests.inference.decentralized._cases import (
 NUM_COEFFS = 10
 
 
+@pytest.mark.slow  # compiles a filter of its own: tens of seconds on 2 cores
 def test_one_round_on_a_complete_graph_fuses_the_teammates_exact_likelihood():
     """A linear-Gaussian reading's log-likelihood is exactly quadratic, so each agent's fit is
     exact, and on a complete graph one round of Metropolis gossip averages exactly: after one
