@@ -131,19 +131,10 @@ def nuts(key: PRNGKey, scenario: Scenario, xy: ArrayLike, y: ArrayLike, num_samp
     prior (``init="prior"``, numpyro's uniform initialization) a chain may start on a plateau
     and never find the mode.
 
-    Measured on a sharp-edged release (60 measurements, one detection 6 m downwind of the
-    source; ``tests/inference/test_grid_reference.py``) against an exact 3-D grid posterior,
-    1000 draws per chain:
-
-    * the former defaults (one chain, ``target_accept_prob=0.9``), chains started from a
-      16 000-particle filter: 0.4-3.7 % divergent transitions over 8 keys, ``log_rate`` sd
-      20-30 % too small;
-    * these chain settings, same start: 0.03-0.25 % divergent in 13 of 14 keys, means within
-      0.08 sd and sds within 9 %; in the fourteenth a chain got stuck in the funnel next to the
-      edge (4.5 % divergent, R-hat 1.25), which the diagnostics flag. Four chains cost about
-      3x one;
-    * the full defaults (``init="filter"``): 0.50 % and 0.30 % divergent on two keys;
-    * ``init="prior"``: 8-23 % divergent, R-hat 1.16-1.81, means 7-20 sd off (3 keys).
+    Why these defaults: on a sharp-edged release the former one-chain, 0.9 settings diverged
+    often and left ``log_rate`` too narrow, and chains started from the prior could stay on a
+    plateau; the measurements against an exact grid posterior are on the benchmarks page
+    (``docs/benchmarks.md``, "Particle filter": ``mcmc.nuts``).
 
     Args:
         key: PRNG key.

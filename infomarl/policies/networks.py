@@ -219,7 +219,7 @@ class Actor(eqx.Module):
         ``(mean[M, d], log_std[M, d])``: the values of a vmap of :meth:`head` over ``zs``.
         The bilinear head is written as one ``[out, Z] x [Z, M]`` product, which stays a
         matrix product once batched over transitions and seeds (a broadcast-and-sum form
-        of it was 5x slower on a CPU)."""
+        of it was several times slower on a CPU)."""
         if self.latent_input == "concat":
             return jax.vmap(lambda z: self.head(feats, z))(zs)
         k = self.out_size

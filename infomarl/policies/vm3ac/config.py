@@ -126,9 +126,8 @@ class VM3ACConfig:
         hidden: hidden widths of every network (one width, repeated).
         q_hidden: hidden widths of the variational ``q`` networks; ``None``: ``hidden``.
             ``q`` only has to approximate ``p(a^j | a^{-j}, s)`` (any ``q`` gives a valid
-            lower bound), so it can be narrower than the critic; on a CPU the saving is
-            small (MPE preset, 4 vmapped seeds: 4.4 ms per update and seed at ``(32, 32)``
-            against 4.8 at ``(64, 64)``).
+            lower bound), so it can be narrower than the critic (on a CPU the saving is
+            small: see the benchmarks page).
         bootstrap: how episode ends are read: ``"termination"`` (no bootstrap),
             ``"truncation"`` (always bootstrap: pure time limits, as in JaxMARL's MPE), or
             ``"auto"``: bootstrap where the env says the end was a truncation (PettingZoo
@@ -446,9 +445,8 @@ VM3AC_EXTRAS: dict[str, dict] = {
     # 0/16 on both; penalty k = -10: 16/16).
     "matrix": dict(beta_mi=0.1, mi_warmup_updates=1000, mi_warmup_alpha=0.01,
                    latent="categorical", num_latents=8),
-    # The bilinear actor: a mixture latent costs one small product, not an actor pass (4
-    # vmapped seeds: 4.4 ms per update and seed against 9.4 with "concat"; the 10^6-step
-    # benchmark run used it).
+    # The bilinear actor: a mixture latent costs one small product, not an actor pass (about
+    # half the update time of "concat": the benchmarks page; the 10^6-step run used it).
     "mpe": dict(beta_mi=0.05, latent="gaussian", latent_dim=4, mixture_size=8,
                 latent_input="bilinear"),
     # Four latent values, the bilinear actor (the mixture's logits from one trunk pass), a
