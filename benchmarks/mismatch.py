@@ -22,7 +22,23 @@ sensor's own, so the sensor model is right and only the plume is wrong. A partic
 same filter on readings drawn from the filter's own model at the same positions with the same
 noise draws.
 
-Reported per sensor and world: the median distance (m) from the posterior mean of (x, y) to
+Each sensor is also run as a *robust* model, :class:`~infomarl.plumes.IntermittentSensor`
+around it, its four numbers fitted (:meth:`IntermittentSensor.fit`) on ``CALIBRATION``
+(10) separate *training* releases (indices 1000-1009, the true source known, as a tracer
+trial at the site would give) and then held fixed for the evaluated releases 0-49. Models:
+
+- ``plain``: the sensor itself, the default scenario's Gaussian plume;
+- ``robust``: the fitted ``IntermittentSensor``, the same plume;
+- ``meander``: the fitted ``IntermittentSensor`` on a plume that also knows the wind's
+  direction statistics, ``GaussianPlume(wind_direction_sd=0.15, wind_direction_time=30)``
+  (what a wind vane beside the team measures; the puff world's meander), fitted against
+  that plume.
+
+The matched control of each model reads the same plain Gaussian-plume data as ``plain``'s
+(the filter's own model, the sensor's noise), so it shows what robustness costs when the
+plume *is* the model.
+
+Reported per model, sensor and world: the median distance (m) from the posterior mean of (x, y) to
 the source, the median posterior sd (sqrt of the trace of the (x, y) covariance, m), and the
 90 % coverage of the source by two regions of the (x, y) posterior: ``hpd`` the
 highest-density region of a weighted Gaussian kernel density of the particles (the rank rule
@@ -33,9 +49,11 @@ rejected as outliers.
 
 Run: ``python -m benchmarks mismatch`` or ``python benchmarks/mismatch.py`` (environment:
 ``MISMATCH_RELEASES`` (default 50), ``MISMATCH_PARTICLES`` (2048), ``MISMATCH_FIRST`` (first
-release index, 0)). Prints one JSON line, with the per-release figures, so that runs over
-consecutive chunks of releases pool into one. About 1-2 minutes a release on a loaded 2-core
-CPU (six filter runs of 300 joint updates each).
+release index, 0), ``MISMATCH_MODELS`` (comma-separated, default ``plain,robust,meander``),
+``MISMATCH_SENSORS`` (default ``gaussian,lognormal,threshold``)). Prints one JSON line, with
+the per-release figures, so that runs over consecutive chunks of releases pool into one. On
+a loaded 2-core CPU about 10-20 s a release for each plain model, sensor and world, and
+30-60 s for each robust one (its likelihood has 17 components).
 """
 
 from __future__ import annotations
@@ -43,6 +61,7 @@ from __future__ import annotations
 import os
 import time
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -53,6 +72,7 @@ from benchmarks.coverage import rank_and_cover
 from infomarl.inference import particle_filter as pf
 from infomarl.plumes import (
     GaussianSensor,
+    IntermittentSensor,
     LogNormalSensor,
     Scenario,
     SourceParams,
@@ -64,6 +84,8 @@ from infomarl.plumes.puff import PuffPlume
 NUM_RELEASES = int(os.environ.get("MISMATCH_RELEASES", "50"))
 NUM_PARTICLES = int(os.environ.get("MISMATCH_PARTICLES", "2048"))
 FIRST = int(os.environ.get("MISMATCH_FIRST", "0"))
+MODELS = os.environ.get("MISMATCH_MODELS", "plain,robust,meander").split(",")
+CALIBRATION = 10  # training releases 1000 .. 1009 for the robust sensors' fit
 SECONDS, AGENTS, SPIN_UP_S = 300, 5, 60.0
 DETECTION = 1e-3  # g/m^3: the default sensor's noise floor
 
@@ -72,6 +94,25 @@ SENSORS = {
     "lognormal": LogNormalSensor(sigma=0.1, floor=1e-3),
     "threshold": ThresholdSensor(threshold=1e-3, false_alarm=0.01, miss=0.01),
 }
+SENSORS = {k: SENSORS[k] for k in os.environ.get("MISMATCH_SENSORS", ",".join(SENSORS)).split(",")}
+
+
+def meander_plume(plume):
+    """The Gaussian plume that also knows the puff world's wind direction statistics."""
+    world = PuffPlume()
+    return eqx.tree_at(lambda p: (p.wind_direction_sd, p.wind_direction_time), plume,
+                       (world.meander_sd, world.meander_time))
+
+
+def calibrate(named, draw, plume, sensor) -> IntermittentSensor:
+    """``IntermittentSensor.fit`` on the training releases 1000 .. 1009 (source known)."""
+    means, ys = [], []
+    for r in range(1000, 1000 + CALIBRATION):
+        key_world, key_noise, _ = jax.random.split(jax.random.fold_in(jax.random.key(0), r), 3)
+        source, xy, puff = draw(key_world)
+        means.append(np.asarray(plume.mean(source, xy)).ravel())
+        ys.append(np.asarray(sensor.sample(key_noise, puff)).ravel())
+    return IntermittentSensor.fit(sensor, np.concatenate(means), np.concatenate(ys))
 
 
 def release(key, named):
@@ -126,12 +167,20 @@ def summarize(belief, source) -> tuple[float, float, bool, bool]:
 def main() -> None:
     named = get_scenario("default")
     gaussian_plume = named.scenario.plume
-    scenarios = {name: Scenario(gaussian_plume, sensor, named.scenario.prior)
-                 for name, sensor in SENSORS.items()}
-    runs = {name: make_filter(sc) for name, sc in scenarios.items()}
     draw = jax.jit(lambda key: release(key, named))
-    rows = {(s, w): [] for s in SENSORS for w in ("puff", "matched")}
-    outliers = {(s, w): 0 for s in SENSORS for w in ("puff", "matched")}
+    scenarios, fitted = {}, {}
+    for model in MODELS:
+        plume = meander_plume(gaussian_plume) if model == "meander" else gaussian_plume
+        for name, sensor in SENSORS.items():
+            if model != "plain":
+                sensor = calibrate(named, draw, plume, sensor)
+                fitted[f"{name}_{model}"] = {k: float(getattr(sensor, k)) for k in (
+                    "intermittency", "spread", "stray", "stray_level")}
+            scenarios[(model, name)] = Scenario(plume, sensor, named.scenario.prior)
+    runs = {k: make_filter(sc) for k, sc in scenarios.items()}
+    worlds = ("puff", "matched")
+    rows = {(*k, w): [] for k in scenarios for w in worlds}
+    outliers = dict.fromkeys(rows, 0)
     detected = {"puff": [], "matched": []}
     start = time.perf_counter()
     for r in tqdm(range(FIRST, FIRST + NUM_RELEASES), desc="mismatch", unit="release"):
@@ -145,25 +194,27 @@ def main() -> None:
             key_sensor = jax.random.fold_in(key_noise, len(name))
             for world, conc in (("puff", puff), ("matched", matched)):
                 y = sensor.sample(key_sensor, conc)  # the same noise draws in both worlds
-                state, n_out = runs[name](key_filter, xy, y)
-                rows[(name, world)].append(summarize(state.belief, source))
-                outliers[(name, world)] += int(n_out)
+                for model in MODELS:
+                    state, n_out = runs[(model, name)](key_filter, xy, y)
+                    rows[(model, name, world)].append(summarize(state.belief, source))
+                    outliers[(model, name, world)] += int(n_out)
     wall = time.perf_counter() - start
     figures = {"releases": NUM_RELEASES, "first": FIRST, "particles": NUM_PARTICLES,
-               "seconds": SECONDS, "agents": AGENTS, "wall_s": wall,
+               "seconds": SECONDS, "agents": AGENTS, "wall_s": wall, "fitted": fitted,
                "readings_above_1mg_puff": float(np.mean(detected["puff"])),
                "readings_above_1mg_matched": float(np.mean(detected["matched"])),
                "coverage_region": "hpd: weighted Gaussian KDE of the particles' (x, y); "
                                   "gaussian: 90 % ellipse of their mean and covariance"}
-    for (name, world), values in rows.items():
+    for (model, name, world), values in rows.items():
         err, sd, hpd, ellipse = (np.asarray(v) for v in zip(*values, strict=True))
-        figures[f"{name}_{world}"] = {
+        label = f"{name}_{world}" if model == "plain" else f"{name}_{model}_{world}"
+        figures[label] = {
             "median_error_m": float(np.median(err)),
             "median_posterior_sd_m": float(np.median(sd)),
             "hpd_coverage_90": float(np.mean(hpd)),
             "gaussian_coverage_90": float(np.mean(ellipse)),
             "median_error_over_sd": float(np.median(err / sd)),
-            "outlier_updates": outliers[(name, world)],
+            "outlier_updates": outliers[(model, name, world)],
             # per release, in order: to pool runs made in chunks (``MISMATCH_FIRST``)
             "per_release": {"error_m": np.round(err, 4).tolist(),
                             "sd_m": np.round(sd, 4).tolist(),

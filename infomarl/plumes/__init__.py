@@ -7,7 +7,13 @@ from infomarl.plumes.isotropic import IsotropicPlume
 from infomarl.plumes.otto import HitModel, otto_mean_hits
 from infomarl.plumes.puff import PuffPlume, PuffState
 from infomarl.plumes.scenarios import NamedScenario, get_scenario
-from infomarl.plumes.sensors import GaussianSensor, LogNormalSensor, PoissonSensor, ThresholdSensor
+from infomarl.plumes.sensors import (
+    GaussianSensor,
+    IntermittentSensor,
+    LogNormalSensor,
+    PoissonSensor,
+    ThresholdSensor,
+)
 from infomarl.plumes.source import PARAM_NAMES, Scenario, SourceParams, SourcePrior
 
 __all__ = [
@@ -20,6 +26,7 @@ __all__ = [
     "PuffPlume",
     "PuffState",
     "GaussianSensor",
+    "IntermittentSensor",
     "LogNormalSensor",
     "PoissonSensor",
     "ThresholdSensor",

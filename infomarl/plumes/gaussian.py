@@ -108,6 +108,15 @@ class GaussianPlume(AbstractPlume):
             zero upwind, unchanged beyond ``w`` downwind, continuously differentiable in
             between. A modelling choice (it changes the likelihood within ``w`` of the source):
             keep ``w`` well below the posterior's spread in the downwind direction.
+        wind_direction_sd: standard deviation ``s`` (rad, >= 0) of a wind direction that
+            turns around its mean more than the stability class assumes (a meandering wind,
+            read off a wind vane): the plume's crosswind variance grows by Taylor's
+            ``(s d)^2 h(d / (u T))``, ``h(t) = 2 (t - 1 + exp(-t)) / t^2`` (1 for ``t -> 0``),
+            the spread of a direction with integral time scale ``T``. ``0`` (default): the
+            Briggs ``sigma_y`` alone. A time average over the meander: pair it with a sensor
+            that expects intermittent readings (:class:`~infomarl.plumes.IntermittentSensor`).
+        wind_direction_time: the wind direction's integral time scale ``T`` (s, > 0);
+            ``inf`` (default) is the short-time limit, ``(s d)^2``.
 
     Example:
         >>> import jax.numpy as jnp
@@ -126,6 +135,8 @@ class GaussianPlume(AbstractPlume):
     urban: bool = eqx.field(default=False, static=True)
     min_distance: float | Array = 1.0
     upwind_taper: float | Array = 0.0
+    wind_direction_sd: float | Array = 0.0
+    wind_direction_time: float | Array = math.inf
 
     def __check_init__(self):
         if not isinstance(self.stability, str) or self.stability not in STABILITY_CLASSES:
@@ -141,23 +152,45 @@ class GaussianPlume(AbstractPlume):
         _check("sensor_height", self.sensor_height, allow_zero=True)
         _check("min_distance", self.min_distance, allow_zero=False)
         _check("upwind_taper", self.upwind_taper, allow_zero=True)
+        _check("wind_direction_sd", self.wind_direction_sd, allow_zero=True)
+        if is_concrete(self.wind_direction_time) and not bool(
+                np.all(np.asarray(self.wind_direction_time) > 0)):
+            raise ValueError("`wind_direction_time` must be > 0 (s; inf for the short-time "
+                             f"limit), got {self.wind_direction_time!r}")
 
     def sigmas(self, downwind_distance: ArrayLike) -> tuple[Array, Array]:
-        """Briggs (1973) horizontal and vertical dispersion coefficients.
+        """Horizontal and vertical dispersion coefficients: Briggs (1973), plus the meander.
 
         Args:
             downwind_distance: downwind distance from the source ``x`` (m, > 0), any shape.
                 Not clamped: :meth:`concentration` clamps to ``min_distance`` before calling.
 
         Returns:
-            ``(sigma_y, sigma_z)`` in metres, each of the shape of ``downwind_distance``.
+            ``(sigma_y, sigma_z)`` in metres, each of the shape of ``downwind_distance``;
+            ``sigma_y`` includes :meth:`meander_variance` where ``wind_direction_sd > 0``.
         """
         x = jnp.asarray(downwind_distance)
         table = _BRIGGS_URBAN if self.urban else _BRIGGS_RURAL
         ay, by, az, bz, pz = table[self.stability]
         sigma_y = ay * x * jax.lax.rsqrt(1.0 + by * x)
         sigma_z = az * x * _power(1.0 + bz * x, pz)
+        if not (is_concrete(self.wind_direction_sd)
+                and bool(np.all(np.asarray(self.wind_direction_sd) == 0))):
+            sigma_y = jnp.sqrt(sigma_y**2 + self.meander_variance(x))
         return sigma_y, sigma_z
+
+    def meander_variance(self, downwind_distance: ArrayLike) -> Array:
+        """Crosswind variance (m^2) the meander adds at a downwind distance ``d`` (m, >= 0):
+        ``(wind_direction_sd * d)^2 h(d / (wind_speed * wind_direction_time))`` with
+        Taylor's ``h(t) = 2 (t - 1 + exp(-t)) / t^2``; zero for ``wind_direction_sd = 0``."""
+        d = jnp.asarray(downwind_distance)
+        t = d / (self.wind_speed * self.wind_direction_time)
+        small = t < 1e-2
+        safe = jnp.where(small, 1.0, t)
+        # 1 - t/3 + t^2/12 near 0, where t - 1 + exp(-t) would cancel
+        h = jnp.where(small, 1.0 - t / 3.0 + t * t / 12.0,
+                      2.0 * (safe - 1.0 + jnp.exp(-safe)) / (safe * safe))
+        return (self.wind_direction_sd * d) ** 2 * h
 
     def wind_coordinates(self, params: SourceParams, xy: ArrayLike) -> tuple[Array, Array]:
         """Downwind and crosswind coordinates of ``xy`` relative to the source.

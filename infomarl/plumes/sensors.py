@@ -29,17 +29,24 @@ from __future__ import annotations
 import math
 from typing import ClassVar
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import numpyro.distributions as dist
-from jax.scipy.special import gammaln, xlogy
+from jax.scipy.special import gammaln, logsumexp, ndtri, xlogy
 
-from infomarl._validation import check_finite, check_positive, is_concrete
+from infomarl._validation import check_finite, check_positive, check_positive_int, is_concrete
 from infomarl.plumes.base import IMPOSSIBLE_LOG_LIKELIHOOD, AbstractSensor
 from infomarl.types import Array, ArrayLike
 
-__all__ = ["GaussianSensor", "LogNormalSensor", "PoissonSensor", "ThresholdSensor"]
+__all__ = [
+    "GaussianSensor",
+    "IntermittentSensor",
+    "LogNormalSensor",
+    "PoissonSensor",
+    "ThresholdSensor",
+]
 
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -337,3 +344,201 @@ class ThresholdSensor(AbstractSensor):
     def log_likelihood_bound(self, outcomes: tuple, noise: tuple) -> tuple[float, float]:
         """A probability mass is ``<= 1``: ``(0, 0)``."""
         return 0.0, 0.0
+
+
+class IntermittentSensor(AbstractSensor):
+    """A robust observation model for intermittent plumes: any sensor read at an
+    instantaneous signal that is mostly zero, occasionally far above the mean, and now and
+    then present where the plume's mean says there is nothing.
+
+    A steady plume model (:class:`~infomarl.plumes.GaussianPlume`) gives the *time-averaged*
+    signal ``mean``; a real plume is a meandering train of puffs, so an instantaneous reading
+    sees nothing most of the time, a peak several times the mean when a puff passes, and
+    sometimes a stray puff the meander carried outside the modelled plume. Read with the plain
+    ``base`` sensor, each is near-impossible and the posterior becomes confidently wrong
+    (``benchmarks/mismatch.py``). Here ``base`` reads an instantaneous signal ``u``::
+
+        u = mean / intermittency * e_k   w.p. intermittency / nodes   (a puff of this plume)
+        u = stray_level * e_k            w.p. stray / nodes           (a stray puff)
+        u = 0                            w.p. 1 - intermittency - stray
+
+    with ``e_k = exp(spread * Phi^-1((k - 1/2) / nodes)) / mean_j(...)``, ``k = 1..nodes``:
+    the in-puff signal is log-normal with log-sd ``spread`` (the puffs' peak-to-mean
+    variability plus any error of the plume's mean; dimensionless), taken at ``nodes``
+    equal-probability quantiles and scaled to average 1, so that the plume's share of ``E[u]``
+    is ``mean`` exactly. The model is this finite mixture of ``base`` distributions, so the
+    filter, NUTS, sampling and the EIG all use one definition; ``intermittency = 1, spread =
+    0, stray = 0`` is ``base`` itself. :meth:`fit` sets the four numbers by maximum likelihood
+    from readings at a known release (a calibration run or a simulation).
+
+    Args:
+        base: the sensor's own noise model (e.g. ``GaussianSensor(1e-3, relative=0.1)``).
+        intermittency: the fraction of time a puff of the plume is at the sensor, in ``(0, 1]``.
+        spread: log-sd of the in-puff signal around its mean, ``>= 0``.
+        stray: the probability of a stray puff, in ``[0, 1 - intermittency]``.
+        stray_level: the mean signal of a stray puff (signal units, ``> 0``).
+        nodes: quantile nodes of the in-puff distribution (a positive int).
+
+    Example:
+        >>> import jax.numpy as jnp
+        >>> robust = IntermittentSensor(GaussianSensor(0.1), intermittency=0.3, spread=1.0)
+        >>> plain = GaussianSensor(0.1)
+        >>> # a zero reading where the mean is 5: impossible for the plain sensor, likely here
+        >>> bool(plain.log_likelihood(0.0, 5.0) < -1000), bool(robust.log_likelihood(0.0, 5.0) > -1)
+        (True, True)
+    """
+
+    base: AbstractSensor
+    intermittency: float | Array = 0.3
+    spread: float | Array = 1.0
+    stray: float | Array = 0.0
+    stray_level: float | Array = 1.0
+    nodes: int = eqx.field(static=True, default=8)
+
+    def __check_init__(self):
+        if not isinstance(self.base, AbstractSensor):
+            raise TypeError(f"`base` must be an AbstractSensor, got {type(self.base).__name__}")
+        if isinstance(self.base, IntermittentSensor):
+            raise TypeError("`base` must not itself be an IntermittentSensor")
+        check_positive_int("nodes", self.nodes)
+        _check_param("spread", self.spread, allow_zero=True)
+        _check_param("stray_level", self.stray_level)
+        if is_concrete(self.intermittency):
+            g = np.asarray(self.intermittency)
+            if not (np.all(np.isfinite(g)) and np.all(g > 0) and np.all(g <= 1)):
+                raise ValueError(f"`intermittency` must be in (0, 1], got {self.intermittency!r}")
+        if is_concrete(self.stray):
+            e = np.asarray(self.stray)
+            if not (np.all(np.isfinite(e)) and np.all(e >= 0) and np.all(e < 1)):
+                raise ValueError(f"`stray` must be a probability in [0, 1), got {self.stray!r}")
+            if is_concrete(self.intermittency) and not np.all(
+                    e + np.asarray(self.intermittency) <= 1.0):
+                raise ValueError("`intermittency + stray` must be <= 1, got "
+                                 f"{self.intermittency!r} + {self.stray!r}")
+
+    @property
+    def discrete(self) -> bool:  # type: ignore[override]
+        """The base sensor's: a mixture of detections is a detection."""
+        return self.base.discrete
+
+    @property
+    def fill_value(self) -> float:  # type: ignore[override]
+        return self.base.fill_value
+
+    def _has_stray(self) -> bool:
+        return not (is_concrete(self.stray) and bool(np.all(np.asarray(self.stray) == 0)))
+
+    def scales(self) -> tuple[Array, Array, Array]:
+        """``(a, b, log w)``, each ``[M]``: the instantaneous signal is ``a * mean + b`` with
+        probability ``w``. Component 0 is the empty one (``a = b = 0``), then ``nodes`` puffs
+        of the plume, then (where ``stray`` may be non-zero) ``nodes`` stray puffs."""
+        dtype = jnp.result_type(float)
+        k = jnp.arange(1, self.nodes + 1, dtype=dtype)
+        e = jnp.exp(jnp.asarray(self.spread, dtype) * ndtri((k - 0.5) / self.nodes))
+        e = e / jnp.mean(e)
+        gamma = jnp.asarray(self.intermittency, dtype)
+        stray = jnp.asarray(self.stray, dtype)
+        zero = jnp.zeros(1, dtype)
+        a, b = [zero, e / gamma], [zero, jnp.zeros_like(e)]
+        log_w = [jnp.reshape(jnp.log1p(-(gamma + stray)), (1,)),
+                 jnp.full(self.nodes, jnp.log(gamma / self.nodes))]
+        if self._has_stray():
+            a.append(jnp.zeros_like(e))
+            b.append(jnp.asarray(self.stray_level, dtype) * e)
+            log_w.append(jnp.full(self.nodes, jnp.log(stray / self.nodes)))
+        return jnp.concatenate(a), jnp.concatenate(b), jnp.concatenate(log_w)
+
+    def _components(self, mean: ArrayLike) -> tuple[Array, Array]:
+        a, b, log_w = self.scales()
+        return jnp.asarray(mean)[..., None] * a + b, log_w
+
+    def distribution(self, mean: ArrayLike) -> dist.Distribution:
+        u, log_w = self._components(mean)
+        mixing = dist.Categorical(logits=jnp.broadcast_to(log_w, u.shape))
+        return dist.MixtureSameFamily(mixing, self.base.distribution(u))
+
+    def log_likelihood(self, y: ArrayLike, mean: ArrayLike) -> Array:
+        """``log sum_k w_k p_base(y | u_k)``, elementwise (broadcasting ``y`` against
+        ``mean``); a component of weight 0 scores ``-inf`` and drops out."""
+        u, log_w = self._components(mean)
+        return logsumexp(self.base.log_likelihood(jnp.asarray(y)[..., None], u) + log_w, axis=-1)
+
+    def noise_std(self, mean: ArrayLike) -> Array:
+        return self.distribution(mean).variance ** 0.5
+
+    def check_measurement(self, y: ArrayLike, name: str = "y") -> None:
+        self.base.check_measurement(y, name)
+
+    @classmethod
+    def fit(cls, base: AbstractSensor, mean: ArrayLike, y: ArrayLike, *, nodes: int = 8,
+            stray: bool = True) -> IntermittentSensor:
+        """Maximum-likelihood ``intermittency``, ``spread``, ``stray`` and ``stray_level``
+        from readings ``y`` taken where the plume model's mean signal is ``mean``.
+
+        A calibration: readings at known positions from a release whose source is known (a
+        field trial, a tracer release, or a simulation of the site), ``mean`` the plume
+        model's prediction there. The four numbers are fitted by L-BFGS on an unconstrained
+        parametrisation (a softmax over the empty, plume and stray probabilities, logs of
+        ``spread`` and ``stray_level``) from three starts; ``base`` is kept as given.
+
+        Args:
+            base: the sensor's own noise model.
+            mean: the plume model's mean signal at each reading, any shape.
+            y: the readings, the shape of ``mean`` (checked by ``base``).
+            nodes: quantile nodes of the fitted sensor.
+            stray: also fit stray puffs (``False``: ``stray = 0``).
+
+        Returns:
+            The fitted :class:`IntermittentSensor`.
+
+        Raises:
+            ValueError: ``mean`` and ``y`` of different shapes, fewer than 10 readings, a
+                non-finite or negative ``mean``, or readings ``base`` rejects.
+        """
+        import scipy.optimize
+
+        mean = np.asarray(mean, np.float64).ravel()
+        y_arr = np.asarray(y)
+        if y_arr.size != mean.size:
+            raise ValueError(f"`y` and `mean` must have the same size, got {y_arr.size} and "
+                             f"{mean.size}")
+        if mean.size < 10:
+            raise ValueError(f"`y` needs at least 10 readings to fit, got {mean.size}")
+        if not (np.all(np.isfinite(mean)) and np.all(mean >= 0)):
+            raise ValueError("`mean` must be finite and >= 0")
+        base.check_measurement(y_arr, "y")
+        nodes = check_positive_int("nodes", nodes)
+        dtype = jnp.result_type(float)
+        m, yy = jnp.asarray(mean, dtype), jnp.asarray(y_arr.ravel(), dtype)
+
+        def unpack(theta):
+            probs = jax.nn.softmax(jnp.concatenate([jnp.zeros(1, theta.dtype), theta[:2]]))
+            e = probs[2] if stray else jnp.zeros((), theta.dtype)
+            g = probs[1] if stray else jax.nn.sigmoid(theta[0])
+            return cls(base, g, jnp.exp(theta[2]), e, jnp.exp(theta[3]), nodes)
+
+        @jax.jit
+        def loss(theta):
+            return -jnp.mean(unpack(theta).log_likelihood(yy, m))
+
+        grad = jax.jit(jax.value_and_grad(loss))
+
+        def fun(t):
+            v, g = grad(jnp.asarray(t, dtype))
+            return float(v), np.asarray(g, np.float64)
+
+        signal = np.abs(np.asarray(yy))
+        level = float(np.quantile(signal, 0.99)) or float(np.max(signal)) or 1.0
+        best = None
+        for g0, s0, e0 in ((0.3, 1.0, 0.01), (0.1, 1.5, 0.003), (0.6, 0.5, 0.03)):
+            t0 = np.array([np.log(g0 / (1 - g0 - e0)), np.log(e0 / (1 - g0 - e0)),
+                           np.log(s0), np.log(level)])
+            res = scipy.optimize.minimize(fun, t0, jac=True, method="L-BFGS-B")
+            if np.isfinite(res.fun) and (best is None or res.fun < best.fun):
+                best = res
+        if best is None:
+            raise ValueError("the fit diverged from every start: are `y` and `mean` in the "
+                             "same units?")
+        fitted = unpack(jnp.asarray(best.x, dtype))
+        return cls(base, float(fitted.intermittency), float(fitted.spread),
+                   float(fitted.stray), float(fitted.stray_level), nodes)

@@ -303,3 +303,57 @@ def test_upwind_taper_is_a_smooth_onset():
     assert np.isfinite(float(g(0.0))) and np.isfinite(float(g(0.5)))
     with pytest.raises(ValueError, match="upwind_taper"):
         GaussianPlume(upwind_taper=-1.0)
+
+
+# -- a meandering wind direction ----------------------------------------------------------------
+def test_meander_widens_the_plume_and_keeps_its_mass():
+    src = SourceParams(0.0, 0.0, 0.0)
+    narrow = GaussianPlume(3.0, 0.0, "C")
+    wide = GaussianPlume(3.0, 0.0, "C", wind_direction_sd=0.15, wind_direction_time=30.0)
+    c = np.linspace(-80.0, 80.0, 4001, dtype=np.float32)
+    for d in (20.0, 50.0, 80.0):
+        xy = jnp.stack([jnp.full(c.shape, d), jnp.asarray(c)], -1)
+        a, b = np.asarray(narrow.concentration(src, xy)), np.asarray(wide.concentration(src, xy))
+        # the crosswind integral (the flux through the cross-section, / u) is the same: the
+        # meander spreads the plume, it does not add or remove material (Riemann sum on a
+        # 0.04 m grid, at most 1e-4 relative error against a sigma of >= 2 m)
+        np.testing.assert_allclose(b.sum(), a.sum(), rtol=1e-4)
+        assert b.max() < a.max()
+        sy0, sy1 = float(narrow.sigmas(d)[0]), float(wide.sigmas(d)[0])
+        np.testing.assert_allclose(sy1**2, sy0**2 + float(wide.meander_variance(d)), rtol=1e-5)
+
+
+def test_meander_variance_is_taylors():
+    # against the puff world's own formula (written in time, not distance: the same Taylor
+    # (1921) variance of an Ornstein-Uhlenbeck direction's integral), and its two limits
+    from infomarl.plumes import PuffPlume
+
+    puff = PuffPlume()
+    plume = GaussianPlume(puff.wind_speed, 0.0, "C", wind_direction_sd=puff.meander_sd,
+                          wind_direction_time=puff.meander_time)
+    d = jnp.array([0.0, 1e-3, 0.5, 10.0, 90.0, 1000.0])
+    np.testing.assert_allclose(plume.meander_variance(d),
+                               puff.meander_variance(d / puff.wind_speed), rtol=1e-5, atol=1e-9)
+    short = GaussianPlume(3.0, 0.0, "C", wind_direction_sd=0.15)  # T = inf: (sd d)^2
+    np.testing.assert_allclose(short.meander_variance(d), (0.15 * d) ** 2, rtol=1e-6)
+    # long times: 2 (u s T)^2 (t / T - 1), a random walk of the crosswind offset
+    far = plume.meander_variance(1e5)
+    np.testing.assert_allclose(far, 2 * (3.0 * 0.15 * 30.0) ** 2 * (1e5 / 90.0 - 1), rtol=1e-4)
+    assert float(GaussianPlume(3.0).meander_variance(50.0)) == 0.0
+
+
+def test_meander_gradient_is_finite_near_the_source():
+    plume = GaussianPlume(3.0, 0.0, "C", wind_direction_sd=0.2, wind_direction_time=20.0)
+    xy = jnp.array([[0.5, 0.1], [1.0 + 1e-4, 0.0], [30.0, 2.0]])
+    g = jax.grad(lambda x: plume.concentration(SourceParams(x, 0.0, 0.0), xy).sum())(0.0)
+    assert np.isfinite(float(g))
+
+
+@pytest.mark.parametrize(("kwargs", "name"), [
+    ({"wind_direction_sd": -0.1}, "wind_direction_sd"),
+    ({"wind_direction_time": 0.0}, "wind_direction_time"),
+    ({"wind_direction_time": -5.0}, "wind_direction_time"),
+])
+def test_meander_invalid_arguments(kwargs, name):
+    with pytest.raises(ValueError, match=f"`{name}`"):
+        GaussianPlume(3.0, **kwargs)

@@ -13,6 +13,7 @@ from scipy.special import expit
 from infomarl.plumes import (
     AbstractSensor,
     GaussianSensor,
+    IntermittentSensor,
     LogNormalSensor,
     PoissonSensor,
     ThresholdSensor,
@@ -379,3 +380,160 @@ def test_check_measurement_accepts(sensor, good):
 def test_invalid_constructor_arguments(make, name):
     with pytest.raises(ValueError, match=f"`{name}`"):
         make()
+
+
+# ---------------------------------------------------------------------------------------------
+# IntermittentSensor: the robust mixture around a base sensor
+# ---------------------------------------------------------------------------------------------
+def intermittent_reference(y, mean, base_logpdf, gamma, spread, stray, level, nodes):
+    """Float64 log-likelihood of the mixture, written from the docstring's definition."""
+    q = (np.arange(1, nodes + 1) - 0.5) / nodes
+    e = np.exp(spread * stats.norm.ppf(q))
+    e = e / e.mean()
+    y, mean = np.broadcast_arrays(f64(y), f64(mean))
+    terms = [np.log1p(-(gamma + stray)) + base_logpdf(y, 0.0 * mean)]
+    terms += [np.log(gamma / nodes) + base_logpdf(y, mean * ek / gamma) for ek in e]
+    if stray > 0:
+        terms += [np.log(stray / nodes) + base_logpdf(y, level * ek + 0.0 * mean) for ek in e]
+    return np.logaddexp.reduce(np.stack(terms), axis=0)
+
+
+def gaussian_logpdf(sigma, relative):
+    return lambda y, m: stats.norm.logpdf(y, m, np.sqrt(sigma**2 + (relative * m) ** 2))
+
+
+@pytest.mark.parametrize(("gamma", "spread", "stray", "nodes"),
+                         [(0.3, 1.0, 0.0, 8), (0.15, 1.5, 0.01, 8), (0.9, 0.2, 0.05, 3)])
+def test_intermittent_log_likelihood_against_its_definition(gamma, spread, stray, nodes):
+    base = GaussianSensor(0.1, relative=0.2)
+    sensor = IntermittentSensor(base, gamma, spread, stray, 0.7, nodes)
+    y = np.array([-0.1, 0.0, 0.3, 1.5, 4.0, 12.0])
+    mean = np.array([0.0, 2.0, 0.3, 1.0, 0.5, 3.0])
+    ref = intermittent_reference(y, mean, gaussian_logpdf(0.1, 0.2), gamma, spread, stray,
+                                 0.7, nodes)
+    # float32 nodes (ndtri, exp) and log-sum-exp: a relative error of ~1e-5 on O(1-10) terms
+    np.testing.assert_allclose(sensor.log_likelihood(y, mean), ref, rtol=1e-4, atol=1e-4)
+    # the numpyro distribution (sampling, NUTS) is the same model as the likelihood
+    np.testing.assert_allclose(sensor.distribution(mean).log_prob(y),
+                               sensor.log_likelihood(y, mean), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("base", [GaussianSensor(0.1, relative=0.2), LogNormalSensor(0.3, 0.01),
+                                  PoissonSensor(dt=2.0, background=0.1),
+                                  ThresholdSensor(0.5, softness=0.1)])
+def test_intermittent_with_one_full_component_is_its_base(base):
+    sensor = IntermittentSensor(base, intermittency=1.0, spread=0.0, stray=0.0)
+    y = np.array([1.0, 0.0, 1.0, 3.0]) if base.discrete else np.array([0.2, 0.9, 1.5, 3.0])
+    mean = np.array([0.0, 0.4, 1.2, 2.0])
+    np.testing.assert_allclose(sensor.log_likelihood(y, mean), base.log_likelihood(y, mean),
+                               rtol=1e-6, atol=1e-6)
+    assert sensor.discrete == base.discrete and sensor.fill_value == base.fill_value
+
+
+def test_intermittent_mean_reading_is_the_plumes_plus_the_strays(key):
+    # E[y | mean] = mean (the plume's share, exactly) + stray * stray_level, for any spread
+    base = GaussianSensor(0.05)
+    sensor = IntermittentSensor(base, intermittency=0.2, spread=1.2, stray=0.02, stray_level=3.0)
+    mean = jnp.array([0.0, 0.5, 4.0])
+    np.testing.assert_allclose(sensor.distribution(mean).mean, mean + 0.06, rtol=1e-5, atol=1e-6)
+    draws = sensor.sample(key, jnp.broadcast_to(mean, (NUM_DRAWS, 3)))
+    se = np.asarray(sensor.noise_std(mean)) / math.sqrt(NUM_DRAWS)
+    # the sample mean within 4 standard errors (a heavy-tailed mixture: 4, not 3)
+    assert np.all(np.abs(np.mean(draws, 0) - (mean + 0.06)) <= 4 * se), (np.mean(draws, 0), se)
+    # mostly empty: about 1 - 0.2 - 0.02 of the readings are noise around 0
+    empty = np.mean(np.abs(np.asarray(draws[:, 2])) < 0.2)
+    assert abs(empty - 0.78) < 4 * math.sqrt(0.78 * 0.22 / NUM_DRAWS) + 0.01, empty
+
+
+def test_intermittent_threshold_converges_to_the_continuous_lognormal():
+    # P(detect | mean) with a step detector: the empty and in-puff parts in closed form,
+    # P(U > thr) = Phi((log(mean / gamma) - spread^2 / 2 - log thr) / spread) for the
+    # continuous log-normal; the 512 equal-probability nodes are within 1 / 512 of it.
+    gamma, spread, fa, miss, thr = 0.3, 1.0, 0.01, 0.02, 0.5
+    sensor = IntermittentSensor(ThresholdSensor(thr, false_alarm=fa, miss=miss), gamma, spread,
+                                nodes=512)
+    mean = np.array([0.05, 0.2, 0.5, 2.0, 10.0])
+    above = stats.norm.cdf((np.log(mean / gamma) - spread**2 / 2 - np.log(thr)) / spread)
+    p = (1 - gamma) * fa + gamma * (fa + (1 - fa - miss) * above)
+    got = np.exp(np.asarray(sensor.log_likelihood(1.0, mean), np.float64))
+    np.testing.assert_allclose(got, p, atol=1.0 / 512)
+    assert sensor.outcome_support(10.0) == 2
+
+
+def test_intermittent_fit_recovers_its_parameters():
+    truth = (0.3, 1.0, 0.01, 0.5)
+    base = GaussianSensor(0.05, relative=0.1)
+    k1, k2 = jax.random.split(jax.random.key(1))
+    mean = jnp.exp(jax.random.uniform(k1, (20_000,), minval=-4.0, maxval=2.0))
+    y = IntermittentSensor(base, *truth).sample(k2, mean)
+    fitted = IntermittentSensor.fit(base, mean, y)
+    got = np.array([fitted.intermittency, fitted.spread, fitted.stray, fitted.stray_level])
+
+    # Standard errors from the observed information at the fit (the Hessian of the total
+    # negative log-likelihood in the four parameters): an ML estimate is within 4 of them.
+    def nll(theta):
+        return -jnp.sum(IntermittentSensor(base, *theta).log_likelihood(y, mean))
+
+    hess = np.asarray(jax.hessian(nll)(jnp.asarray(got, jnp.float32)), np.float64)
+    se = np.sqrt(np.diag(np.linalg.inv(hess)))
+    assert np.all(np.isfinite(se)) and np.all(se < 0.2 * np.array(truth)), se
+    assert np.all(np.abs(got - np.array(truth)) <= 4 * se), (got, se)
+
+
+def test_intermittent_fit_rejects_bad_input():
+    base = GaussianSensor(0.05)
+    with pytest.raises(ValueError, match="`y` and `mean`"):
+        IntermittentSensor.fit(base, np.ones(20), np.ones(21))
+    with pytest.raises(ValueError, match="at least 10"):
+        IntermittentSensor.fit(base, np.ones(5), np.ones(5))
+    with pytest.raises(ValueError, match="`mean`"):
+        IntermittentSensor.fit(base, -np.ones(20), np.ones(20))
+    with pytest.raises(ValueError, match="`y`"):
+        IntermittentSensor.fit(LogNormalSensor(0.3), np.ones(20), np.zeros(20))
+
+
+@pytest.mark.parametrize(("kwargs", "error", "name"), [
+    ({"intermittency": 0.0}, ValueError, "intermittency"),
+    ({"intermittency": 1.5}, ValueError, "intermittency"),
+    ({"spread": -0.1}, ValueError, "spread"),
+    ({"stray": -0.01}, ValueError, "stray"),
+    ({"stray": 0.5, "intermittency": 0.6}, ValueError, "intermittency \\+ stray"),
+    ({"stray_level": 0.0}, ValueError, "stray_level"),
+    ({"nodes": 0}, ValueError, "nodes"),
+    ({"nodes": 2.5}, TypeError, "nodes"),
+    ({"base": "gaussian"}, TypeError, "base"),
+    ({"base": IntermittentSensor(GaussianSensor(0.1))}, TypeError, "base"),
+])
+def test_intermittent_invalid_arguments(kwargs, error, name):
+    kwargs = {"base": GaussianSensor(0.1), **kwargs}
+    with pytest.raises(error, match=f"`{name}`"):
+        IntermittentSensor(**kwargs)
+
+
+@pytest.mark.slow  # compiles a filter of its own: tens of seconds on 2 cores
+def test_intermittent_sensor_drives_the_filter_and_the_eig():
+    from infomarl.inference import expected_information_gain, particle_filter
+    from infomarl.inference.belief import ParticleBelief
+    from infomarl.plumes import Scenario, SourceParams, get_scenario
+
+    named = get_scenario("default").scenario
+    sensor = IntermittentSensor(GaussianSensor(1e-3, relative=0.1), 0.3, 1.0, 0.005, 0.05)
+    scenario = Scenario(named.plume, sensor, named.prior)
+    truth = SourceParams(jnp.array(30.0), jnp.array(50.0), jnp.array(named.prior.log_rate_mean))
+    xy = jax.random.uniform(jax.random.key(5), (1500, 2), minval=jnp.array([30.0, 20.0]),
+                            maxval=jnp.array([100.0, 80.0]))
+    y = scenario.simulate(jax.random.key(6), truth, xy)
+    state = particle_filter.init(jax.random.key(7), scenario, 1024, xy.shape[0])
+    state, _ = particle_filter.run(jax.random.key(8), state, scenario, xy, y)
+    mean, sd = np.asarray(state.belief.mean()), np.asarray(state.belief.std())
+    # informative (well below the prior's 100 / sqrt(12) m sd in x and y) and covering: under
+    # its own model the posterior mean is about one sd off the truth, 4 sd fail w.p. ~1e-4
+    assert np.all(sd[:2] < 100.0 / math.sqrt(12.0) / 5), sd
+    assert np.all(np.abs(mean - np.asarray(truth.stack())) <= 4.0 * sd), (mean, sd)
+    # the EIG of a first reading (prior particles): mid-box, where many particles' plumes
+    # pass, against far upwind of the whole box, where no particle gives a signal
+    belief = ParticleBelief.from_prior(jax.random.key(9), scenario, 512)
+    cands = jnp.array([[70.0, 50.0], [-400.0, 50.0]])
+    res = expected_information_gain(jax.random.key(10), belief, scenario, cands, 4096)
+    eig, se = np.asarray(res.eig), np.asarray(res.stderr)
+    assert eig[0] > eig[1] + 4 * math.hypot(se[0], se[1]), (eig, se)
