@@ -122,6 +122,13 @@ def _add_localize(sub) -> None:
     _option(p, "--scenario", default="default",
             help="named scenario: default (100 m, dense plume) or sparse (500 m, narrow plume, "
                  "most readings background)")
+    _option(p, "--world", default="model",
+            help="where readings come from: model (default; the scenario's plume and "
+                 "sensor) or puff (an intermittent, meandering puff plume the agents do not "
+                 "model)")
+    _option(p, "--sensor", default="auto",
+            help="the agents' sensor model: auto (default; robust in a puff world), plain, "
+                 "or robust (an IntermittentSensor fitted on calibration releases)")
     _option(p, "--message-loss", type=float, default=0.0,
             help="probability a message is lost (default 0)")
     _out_and_progress(p)
@@ -133,7 +140,8 @@ def _localize(args) -> int:
     summary = run_localize(LocalizeConfig(
         num_agents=args.agents, num_steps=args.steps, policies=args.policy, seed=args.seed,
         num_particles=args.particles, communication=args.communication,
-        scenario=args.scenario, message_loss=args.message_loss, out=args.out,
+        scenario=args.scenario, world=args.world, sensor=args.sensor,
+        message_loss=args.message_loss, out=args.out,
         progress=not args.no_progress))
     print(f"{'policy':>8} {'info gain':>10} {'error m':>8} {'steps<5m':>9} {'dist m':>8} "
           f"{'messages':>9} {'in plume':>9}")

@@ -15,6 +15,8 @@ from infomarl.inference import decentralized, particle_filter
 from infomarl.inference.belief import ParticleBelief
 from infomarl.inference.decentralized import FLOATS_PER_MEASUREMENT, SharingState
 from infomarl.inference.particle_filter import FilterState
+from infomarl.plumes.base import AbstractSensor
+from infomarl.plumes.puff import PuffPlume, PuffState
 from infomarl.plumes.scenarios import START_MODES
 from infomarl.plumes.source import Scenario, SourceParams
 from infomarl.tree import take
@@ -60,6 +62,9 @@ class PlumeSearchState(NamedTuple):
             deployment, when every agent knows the team's start positions).
         floats: ``[A]`` payload floats sent so far.
         sensed: ``[A]`` int32, measurements each agent has taken.
+        world: the puff world's :class:`~infomarl.plumes.PuffState` when the env has a
+            ``world`` (hidden, like ``source``); ``None`` when readings come from the
+            scenario's own model.
     """
 
     source: SourceParams
@@ -76,6 +81,7 @@ class PlumeSearchState(NamedTuple):
     heard_time: Array
     floats: Array
     sensed: Array
+    world: PuffState | None = None
 
 
 class AgentView(NamedTuple):
@@ -212,6 +218,18 @@ class PlumeSearch(MultiAgentEnv):
             array ``[A, 2]`` (m).
         filter_options: keyword options of ``particle_filter.build_kernel`` as a tuple of
             pairs (hashable, static).
+        world: where the readings come from. ``None`` (default): the scenario's own model
+            (its plume's mean read by its sensor). A :class:`~infomarl.plumes.PuffPlume`: an
+            intermittent, meandering puff world the agents' filters do *not* model; it is
+            spun up for ``world_spin_up_s`` s at reset and advanced ``step_seconds`` s per
+            step, and the agents read its instantaneous concentration with
+            ``world_sensor``.
+        world_sensor: the sensor that reads the puff world (its noise is the hardware's);
+            default the scenario's sensor, or its ``base`` when that is an
+            :class:`~infomarl.plumes.IntermittentSensor` (the robust model is the agents'
+            belief, not the instrument).
+        step_seconds: seconds of world time per step (a multiple of the world's ``dt``).
+        world_spin_up_s: seconds the puff world develops before the first step.
 
     Observations (per agent, float32 ``[14 + 3 (A - 1)]``), all from the agent's view: own
     position (2), last own measurement (1), belief mean (3), belief covariance upper triangle
@@ -242,13 +260,19 @@ class PlumeSearch(MultiAgentEnv):
     start: str | Array = eqx.field(static=True)
     start_positions: Array | None
     fusion: decentralized.FusionScheme = eqx.field(static=True)
+    world: PuffPlume | None
+    world_sensor: AbstractSensor | None
+    world_substeps: int = eqx.field(static=True)
+    world_spin_up: int = eqx.field(static=True)
 
     def __init__(self, scenario: Scenario, num_agents: int = 5, max_steps: int = 300, *,
                  num_particles: int = 1024, communication: str = "full",
                  comm_range: float = 30.0, message_loss: float = 0.0, max_hops: int = 1,
                  max_speed: float = 2.0,
                  action_mode: str = "discrete", belief_updates: bool = True,
-                 start="downwind", filter_options: tuple = ()):
+                 start="downwind", filter_options: tuple = (), world: PuffPlume | None = None,
+                 world_sensor: AbstractSensor | None = None, step_seconds: float = 1.0,
+                 world_spin_up_s: float = 60.0):
         if not isinstance(scenario, Scenario):
             raise TypeError(f"`scenario` must be a Scenario, got {type(scenario).__name__}")
         self.scenario = scenario
@@ -282,6 +306,20 @@ class PlumeSearch(MultiAgentEnv):
                 raise ValueError(f"`start` must be finite positions [{self.num_agents}, 2], got "
                                  f"shape {pos.shape}")
             self.start, self.start_positions = "fixed", pos
+        if world is not None and not isinstance(world, PuffPlume):
+            raise TypeError(f"`world` must be a PuffPlume or None, got {type(world).__name__}")
+        if world_sensor is not None and not isinstance(world_sensor, AbstractSensor):
+            raise TypeError(f"`world_sensor` must be an AbstractSensor, got "
+                            f"{type(world_sensor).__name__}")
+        if world is not None and world_sensor is None:
+            world_sensor = getattr(scenario.sensor, "base", scenario.sensor)
+        self.world, self.world_sensor = world, world_sensor
+        if world is None:
+            self.world_substeps = self.world_spin_up = 0
+        else:
+            self.world_substeps = world.steps_for(step_seconds, name="step_seconds")
+            self.world_spin_up = world.steps_for(world_spin_up_s, name="world_spin_up_s",
+                                                 allow_zero=True)
         # Built once: the measurement-sharing scheme the agents' filters are updated with.
         self.fusion = decentralized.measurement_sharing(
             self.scenario, max_hops=self.max_hops,
@@ -356,10 +394,15 @@ class PlumeSearch(MultiAgentEnv):
         team = self.fusion.init(key_filters, a, self.num_particles, self.capacity)
         deployed = jnp.broadcast_to(positions[None], (a, a, 2))
         zeros_f, zeros_i = jnp.zeros(a, dtype), jnp.zeros(a, jnp.int32)
+        world = None
+        if self.world is not None:  # its own stream: the model world's draws stay as they were
+            key_init, key_spin = jax.random.split(jax.random.fold_in(key, 1))
+            world = self.world.advance(key_spin, self.world.init(key_init, source),
+                                       self.world_spin_up)
         state = PlumeSearchState(
             source, positions, team.filters, zeros_f, zeros_f, zeros_i,
             jnp.zeros((), jnp.int32), team.shared, self.adjacency(key_links, positions),
-            deployed, deployed, jnp.zeros((a, a), jnp.int32), zeros_i, zeros_i)
+            deployed, deployed, jnp.zeros((a, a), jnp.int32), zeros_i, zeros_i, world)
         return self.get_obs(state), state
 
     def graph(self, positions: Array, alive: Array | None = None) -> decentralized.CommGraph:
@@ -447,7 +490,14 @@ class PlumeSearch(MultiAgentEnv):
         velocity = jnp.where(active[:, None], self.actions_to_velocity(actions), 0.0)
         new_pos = jnp.clip(state.positions + velocity, lo, hi).astype(dtype)
         moved = jnp.linalg.norm(new_pos - state.positions, axis=-1)
-        y = self.scenario.simulate(key_noise, state.source, new_pos).astype(dtype)
+        world = state.world
+        if self.world is None:
+            y = self.scenario.simulate(key_noise, state.source, new_pos).astype(dtype)
+        else:  # the step's world time passes, then every agent reads it at once
+            world = self.world.advance(jax.random.fold_in(key_noise, 1), world,
+                                       self.world_substeps)
+            conc = self.world.concentration(world, new_pos)
+            y = self.world_sensor.sample(key_noise, conc).astype(dtype)
         sends = transmit & active
 
         # Announcements: on this step's realized links, drawn from the graph at the
@@ -491,7 +541,7 @@ class PlumeSearch(MultiAgentEnv):
             state.source, new_pos, filters, jnp.where(active, y, state.last_measurement),
             (state.distance + moved).astype(dtype), state.messages + sent + ann_msgs, t_new,
             sharing, self.adjacency(key_links, new_pos), heard_position, heard_target,
-            heard_time, state.floats + floats, state.sensed + active.astype(jnp.int32))
+            heard_time, state.floats + floats, state.sensed + active.astype(jnp.int32), world)
         obs = self.get_obs(new_state)
         done = new_state.step >= self.max_steps
         rewards = {ag: gain[i] for i, ag in enumerate(self.agents)}

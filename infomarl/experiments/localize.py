@@ -6,6 +6,7 @@ import json
 import time
 from dataclasses import asdict, dataclass
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,8 +15,11 @@ from tqdm.auto import tqdm
 from infomarl._validation import check_out_dir, check_positive_int
 from infomarl.envs.plume_search import COMMUNICATION_MODES, PlumeSearch
 from infomarl.experiments._common import plan_and_step
+from infomarl.plumes.gaussian import GaussianPlume
+from infomarl.plumes.puff import PuffPlume
 from infomarl.plumes.scenarios import SCENARIOS, NamedScenario, get_scenario
-from infomarl.plumes.source import SourceParams
+from infomarl.plumes.sensors import IntermittentSensor
+from infomarl.plumes.source import Scenario, SourceParams
 from infomarl.policies.heuristics import (
     Heuristic,
     cost_weight_motion,
@@ -24,10 +28,19 @@ from infomarl.policies.heuristics import (
 )
 from infomarl.tree import take
 
-__all__ = ["LocalizeConfig", "POLICIES", "make_policy", "make_env", "make_advance", "run_policy",
-           "run_localize", "sample_release", "summarize", "density_at"]
+__all__ = ["LocalizeConfig", "POLICIES", "WORLDS", "SENSOR_MODES", "make_policy", "make_env",
+           "make_advance", "run_policy", "run_localize", "sample_release", "summarize",
+           "density_at", "puff_world", "robust_scenario"]
 
 POLICIES = ("info", "cost", "random")
+#: Where the readings come from: the scenario's own model, or an intermittent puff plume.
+WORLDS = ("model", "puff")
+#: The agents' sensor model: ``auto`` (robust in a puff world, plain otherwise), ``plain``
+#: (the scenario's sensor) or ``robust`` (an ``IntermittentSensor`` fitted to the world).
+SENSOR_MODES = ("auto", "plain", "robust")
+#: Calibration releases (source known) the robust sensor is fitted on, and their readings:
+#: 5 positions a second, uniform over the domain, for 300 s.
+CALIBRATION_RELEASES, CALIBRATION_SECONDS, CALIBRATION_AGENTS = 10, 300, 5
 RECORDS = ("positions", "measurements", "information_gain", "estimate_error", "distance",
            "messages", "above_background")
 
@@ -56,6 +69,14 @@ class LocalizeConfig:
         num_particles: particles per agent.
         communication: ``"full"``, ``"range"`` or ``"none"``.
         scenario: a named scenario (:data:`infomarl.plumes.scenarios.SCENARIOS`).
+        world: ``"model"`` (readings from the scenario's own plume and sensor) or ``"puff"``
+            (an intermittent, meandering :class:`~infomarl.plumes.PuffPlume` with the
+            scenario's wind, :func:`puff_world`, read by the scenario's sensor).
+        sensor: the agents' sensor model, one of :data:`SENSOR_MODES`: ``"robust"`` is
+            :func:`robust_scenario` (an ``IntermittentSensor`` fitted on calibration
+            releases of the world, and in a puff world a plume that knows the wind's
+            meander), ``"plain"`` the scenario's own; ``"auto"`` (default) is robust in a
+            puff world, plain otherwise.
         message_loss: probability a message is lost.
         out: output folder (must not be an existing file).
         progress: show a progress bar.
@@ -74,6 +95,8 @@ class LocalizeConfig:
     num_particles: int = 1024
     communication: str = "full"
     scenario: str = "default"
+    world: str = "model"
+    sensor: str = "auto"
     message_loss: float = 0.0
     out: str = "results"
     progress: bool = True
@@ -99,6 +122,14 @@ class LocalizeConfig:
         if self.scenario not in SCENARIOS:
             raise ValueError(f"`scenario` must be one of {tuple(SCENARIOS)}, got "
                              f"{self.scenario!r}")
+        if self.world not in WORLDS:
+            raise ValueError(f"`world` must be one of {WORLDS}, got {self.world!r}")
+        if self.sensor not in SENSOR_MODES:
+            raise ValueError(f"`sensor` must be one of {SENSOR_MODES}, got {self.sensor!r}")
+        if self.world == "puff" and not isinstance(get_scenario(self.scenario).scenario.plume,
+                                                   GaussianPlume):
+            raise ValueError(f"`world` 'puff' needs a Gaussian-plume scenario; "
+                             f"{self.scenario!r} is not one")
         if not 0.0 <= self.message_loss <= 1.0:
             raise ValueError(f"`message_loss` must be a probability in [0, 1], got "
                              f"{self.message_loss!r}")
@@ -107,13 +138,68 @@ class LocalizeConfig:
 
 def make_env(named: NamedScenario | str, num_agents: int, num_steps: int, *,
              num_particles: int = 1024, communication: str = "full",
-             message_loss: float = 0.0, **kwargs) -> PlumeSearch:
-    """The ``PlumeSearch`` of a named scenario (its start layout, speed and radio range)."""
+             message_loss: float = 0.0, scenario: Scenario | None = None,
+             **kwargs) -> PlumeSearch:
+    """The ``PlumeSearch`` of a named scenario (its start layout, speed and radio range);
+    ``scenario`` replaces the agents' models (e.g. :func:`robust_scenario`), ``kwargs`` go
+    to ``PlumeSearch`` (e.g. ``world=puff_world(named)``)."""
     named = get_scenario(named) if isinstance(named, str) else named
-    return PlumeSearch(named.scenario, num_agents, num_steps, num_particles=num_particles,
+    scenario = named.scenario if scenario is None else scenario
+    return PlumeSearch(scenario, num_agents, num_steps, num_particles=num_particles,
                        communication=communication, comm_range=named.comm_range,
                        message_loss=message_loss, max_speed=named.max_speed,
                        start=named.start, **kwargs)
+
+
+def puff_world(named: NamedScenario) -> PuffPlume:
+    """The puff world of a Gaussian-plume scenario: :class:`PuffPlume`'s defaults (puffs at
+    10/s, a direction meandering with sd 0.15 rad over 30 s) with the scenario's mean wind
+    and heights."""
+    plume = named.scenario.plume
+    if not isinstance(plume, GaussianPlume):
+        raise ValueError(f"a puff world needs a GaussianPlume scenario, got "
+                         f"{type(plume).__name__}")
+    return PuffPlume(wind_speed=plume.wind_speed, wind_direction=plume.wind_direction,
+                     release_height=plume.release_height, sensor_height=plume.sensor_height)
+
+
+def robust_scenario(key, named: NamedScenario, world: PuffPlume | None) -> Scenario:
+    """The scenario of agents that expect an intermittent plume: an ``IntermittentSensor``
+    around the scenario's sensor, fitted (:meth:`IntermittentSensor.fit`) on
+    :data:`CALIBRATION_RELEASES` releases of ``world`` (``None``: the scenario's own model)
+    whose sources are known, and in a puff world a Gaussian plume widened by the wind's
+    meander (``wind_direction_sd`` and ``wind_direction_time`` of the world, what a wind
+    vane beside the team measures).
+
+    Args:
+        key: PRNG key of the calibration releases (keep it apart from the evaluated ones).
+        named: the named scenario.
+        world: the puff world, or ``None``.
+    """
+    scenario = named.scenario
+    plume = scenario.plume
+    if world is not None:
+        plume = eqx.tree_at(lambda p: (p.wind_direction_sd, p.wind_direction_time), plume,
+                            (world.meander_sd, world.meander_time))
+    prior = scenario.prior
+
+    @jax.jit
+    def readings(key):
+        key_src, key_xy, key_world, key_noise = jax.random.split(key, 4)
+        source = sample_release(key_src, named)
+        xy = jax.random.uniform(key_xy, (CALIBRATION_SECONDS, CALIBRATION_AGENTS, 2),
+                                minval=prior.lo, maxval=prior.hi)
+        if world is None:
+            conc = scenario.plume.mean(source, xy)
+        else:
+            conc = world.simulate(key_world, source, xy)
+        return plume.mean(source, xy), scenario.sensor.sample(key_noise, conc)
+
+    means, ys = zip(*(readings(k) for k in jax.random.split(key, CALIBRATION_RELEASES)),
+                    strict=True)
+    sensor = IntermittentSensor.fit(scenario.sensor, np.concatenate([np.ravel(m) for m in means]),
+                                    np.concatenate([np.ravel(y) for y in ys]))
+    return Scenario(plume, sensor, prior)
 
 
 def make_advance(env: PlumeSearch, policy: Heuristic, chunk: int):
@@ -263,12 +349,15 @@ def run_localize(config: LocalizeConfig = LocalizeConfig()) -> dict:
     from infomarl.plotting import plot_localization
 
     named = get_scenario(config.scenario)
-    scenario = named.scenario
-    env = make_env(named, config.num_agents, config.num_steps,
-                   num_particles=config.num_particles, communication=config.communication,
-                   message_loss=config.message_loss)
     key = jax.random.key(config.seed)
     key_src, key_runs = jax.random.split(key)
+    world = puff_world(named) if config.world == "puff" else None
+    robust = config.sensor == "robust" or (config.sensor == "auto" and world is not None)
+    scenario = (robust_scenario(jax.random.fold_in(key, 2), named, world) if robust
+                else named.scenario)
+    env = make_env(named, config.num_agents, config.num_steps,
+                   num_particles=config.num_particles, communication=config.communication,
+                   message_loss=config.message_loss, scenario=scenario, world=world)
     source = sample_release(key_src, named)
     runs = {}
     total = config.num_steps * len(config.policies)
@@ -279,6 +368,8 @@ def run_localize(config: LocalizeConfig = LocalizeConfig()) -> dict:
             runs[name] = run_policy(key_runs, env, make_policy(name), source, config.num_steps,
                                     config.chunk, bar)
     summary = {"config": asdict(config),
+               "sensor": {k: float(getattr(scenario.sensor, k)) for k in (
+                   "intermittency", "spread", "stray", "stray_level")} if robust else "plain",
                "source": {"x": float(source.x), "y": float(source.y),
                           "log_rate": float(source.log_rate)},
                "policies": {name: summarize(run, source=source) for name, run in runs.items()}}
@@ -293,7 +384,8 @@ def run_localize(config: LocalizeConfig = LocalizeConfig()) -> dict:
     first = config.policies[0]
     final = runs[first]["state"]
     belief = take(final.filters.belief, 0)
-    noise = np.asarray(scenario.sensor.noise_std(jnp.asarray(runs[first]["measurements"])))
+    instrument = getattr(scenario.sensor, "base", scenario.sensor)  # the hardware's noise
+    noise = np.asarray(instrument.noise_std(jnp.asarray(runs[first]["measurements"])))
     png = plot_localization(
         out / "localize.png", bounds=np.asarray(scenario.prior.bounds), runs=runs,
         track_policy=first, particles=np.asarray(belief.array()),

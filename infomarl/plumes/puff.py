@@ -168,8 +168,16 @@ class PuffPlume(AbstractPlume):
         """A puff's sd at ``age`` (s, any shape): ``sqrt(initial_sd^2 + growth * age)`` (m)."""
         return jnp.sqrt(self.initial_sd**2 + self.growth * jnp.maximum(jnp.asarray(age), 0.0))
 
-    def _steps(self, name: str, seconds: float, *, allow_zero: bool) -> int:
-        """``seconds`` as a whole number of ``dt`` steps (static)."""
+    def steps_for(self, seconds: float, *, name: str = "seconds",
+                  allow_zero: bool = False) -> int:
+        """``seconds`` (a Python number, a multiple of ``dt``) as a whole number of ``dt``
+        steps, for :meth:`advance`; ``name`` is the argument an error names.
+
+        Raises:
+            TypeError: a traced ``seconds`` (it sets a loop length).
+            ValueError: ``seconds`` negative (or zero without ``allow_zero``), or not a
+                multiple of ``dt``.
+        """
         if isinstance(seconds, jax.core.Tracer):
             raise TypeError(f"`{name}` must be a Python number (it sets a loop length)")
         check_positive(name, seconds, allow_zero=allow_zero)
@@ -317,8 +325,8 @@ class PuffPlume(AbstractPlume):
             raise ValueError(f"`xy_t` must have shape (T, ..., 2), got {jnp.shape(xy_t)}")
         if is_concrete(xy_t):
             check_finite("xy_t", xy_t)
-        n_spin = self._steps("spin_up_s", spin_up_s, allow_zero=True)
-        n_sub = self._steps("interval_s", interval_s, allow_zero=False)
+        n_spin = self.steps_for(spin_up_s, name="spin_up_s", allow_zero=True)
+        n_sub = self.steps_for(interval_s, name="interval_s")
         key_init, key_spin, key_run = jax.random.split(key, 3)
         state = self.advance(key_spin, self.init(key_init, params), n_spin)
 

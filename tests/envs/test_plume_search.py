@@ -269,3 +269,43 @@ def test_sparse_scenario_readings_are_mostly_background():
     assert float(jnp.mean(above)) < 0.05
     with pytest.raises(ValueError, match="scenario"):
         get_scenario("dense")
+
+
+def test_a_puff_world_drives_the_readings():
+    from infomarl.plumes import GaussianSensor, IntermittentSensor, PuffPlume, Scenario
+
+    world = PuffPlume()
+    robust = Scenario(SCENARIO.plume, IntermittentSensor(GaussianSensor(1e-3, relative=0.1)),
+                      SCENARIO.prior)
+    env = PlumeSearch(robust, 3, 6, num_particles=32, world=world, step_seconds=2.0,
+                      world_spin_up_s=30.0)
+    # the instrument reads the world: the robust model is the agents' belief, not the hardware
+    assert env.world_sensor == robust.sensor.base
+    key = jax.random.key(4)
+    _, state = env.reset(key)
+    assert int(state.world.steps) == 300  # 30 s of 0.1 s steps
+    _, new, *_ = env.step_env(key, state, west(env))
+    assert int(new.world.steps) == 320  # one step = 2 s
+    # each agent's reading is the instrument's at the world's instantaneous concentration
+    # where it now is (the step's noise key, the env's first split)
+    key_noise = jax.random.split(key, 3)[0]
+    conc = world.concentration(new.world, new.positions)
+    expected = env.world_sensor.sample(key_noise, conc)
+    np.testing.assert_allclose(new.last_measurement, expected, rtol=1e-6)
+    # the true source stays the world's: the views carry nothing of it
+    assert new.world.source == new.source
+    # without a world the state carries none
+    assert small_env().reset(key)[1].world is None
+
+
+def test_bad_world_arguments_raise():
+    from infomarl.plumes import PuffPlume
+
+    with pytest.raises(TypeError, match="`world`"):
+        small_env(world="puff")
+    with pytest.raises(TypeError, match="`world_sensor`"):
+        small_env(world=PuffPlume(), world_sensor="gaussian")
+    with pytest.raises(ValueError, match="`step_seconds`"):
+        small_env(world=PuffPlume(), step_seconds=0.15)
+    with pytest.raises(ValueError, match="`world_spin_up_s`"):
+        small_env(world=PuffPlume(), world_spin_up_s=-1.0)

@@ -73,7 +73,9 @@ def test_run_policy_runs_exactly_the_steps_asked(tmp_path):
     (["localize", "--particles", "-3"], "--particles must be a positive integer, got -3"),
     (["localize", "--communication", "radio"], "--communication must be one of"),
     (["localize", "--scenario", "dense"], "--scenario must be one of ('default', 'sparse')"),
-    (["localize", "--message-loss", "1.5"], "--message-loss must be a probability")])
+    (["localize", "--message-loss", "1.5"], "--message-loss must be a probability"),
+    (["localize", "--world", "lab"], "--world must be one of ('model', 'puff')"),
+    (["localize", "--sensor", "best"], "--sensor must be one of ('auto', 'plain', 'robust')")])
 def test_bad_arguments(capsys, argv, message):
     with pytest.raises(SystemExit) as exc:
         main(argv)
@@ -99,3 +101,23 @@ def test_out_must_not_be_an_existing_file(tmp_path, capsys):
         main(["localize", "--steps", "2", "--out", str(target)])
     assert "is an existing file" in capsys.readouterr().err
     assert target.read_text() == "keep me"
+
+
+def test_the_robust_scenario_fits_the_world_it_is_calibrated_on():
+    """Calibrated on the scenario's own model the fitted sensor is (nearly) the plain one;
+    calibrated on the puff world it expects a mostly empty, heavy-tailed signal and the
+    plume it believes is widened by the world's meander."""
+    from infomarl.experiments.localize import puff_world, robust_scenario
+    from infomarl.plumes import get_scenario
+
+    named = get_scenario("default")
+    model = robust_scenario(jax.random.key(3), named, None)
+    # 15 000 noise-only-spread readings: every plume reading is its mean, so the ML fit sits
+    # at the boundary (intermittency 1, spread 0) up to the optimiser's tolerance
+    assert model.sensor.intermittency > 0.9 and model.sensor.spread < 0.2, model.sensor
+    world = puff_world(named)
+    puff = robust_scenario(jax.random.key(3), named, world)
+    # the puff world is read above 1 mg/m^3 in ~4 % of the readings, against ~8 % for its
+    # mean plume: well under half of the time a puff is at a sensor
+    assert puff.sensor.intermittency < 0.5 and puff.sensor.spread > 0.5, puff.sensor
+    assert float(puff.plume.wind_direction_sd) == float(world.meander_sd)
