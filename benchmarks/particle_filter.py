@@ -8,9 +8,17 @@ particle_filter`` runs everything; ``python benchmarks/particle_filter.py ibis``
 The *bare formula* is the Gaussian plume and the Gaussian sensor's log-density written as one
 jitted expression (no validation, masks or guards); the *floor* every ratio below is taken
 against is the faster of it and ``Scenario.log_likelihood`` on the same 10^4 x 300 work.
-The ``particles`` library is not a dependency; the figure its IBIS needed for the same work
-on this CPU (7.37 s, 300 measurements, N = 10^4) is quoted from the issue that asked for this
-run, not measured here.
+``peer`` (``python benchmarks/particle_filter.py peer``) runs the peer side by side: the
+``particles`` library's IBIS (Chopin's; not a dependency of any extra: its metadata pins
+``numpy<2``, which JAX cannot use, while its code runs on NumPy 2, so install it beside
+infomarl with ``pip install --no-deps particles==0.4 && pip install numba scikit-learn
+joblib``) on the same 300 measurements
+with N = 10^4, standard IBIS (``wastefree=False``) and its default adaptive Gaussian
+random-walk moves, the likelihood in NumPy as its users write it; in the same process,
+alternating with this filter's ``run``. Both posteriors (mean, sd) and log-evidences are
+compared with an exact grid posterior (float64, 96^3 cells over +-8 sd of the posterior).
+The ``ibis`` part's ``particles_ibis_quoted_s`` is the earlier figure quoted from an issue
+(another session's machine), kept only to show what the side-by-side run replaces.
 """
 
 from __future__ import annotations
@@ -149,6 +157,139 @@ def ibis_comparable(scenario, figures, n=10_000, num_steps=300, repeat=5):
         "targets": {"total_s": 0.5, "over_floor": 1.3, "loglik_over_bare": 1.3},
     })
     return per_eval
+
+
+def _numpy_plume(scenario):
+    """``conc(x[N], y[N], log_rate[N], xy[2]) -> [N]`` and the sensor's ``(sigma^2, rel^2)``:
+    the scenario's Gaussian plume (wind along +x) in float64 NumPy, as a peer's user writes it."""
+    plume, sensor = scenario.plume, scenario.sensor
+    ay, by, az, bz, pz = (_BRIGGS_URBAN if plume.urban else _BRIGGS_RURAL)[plume.stability]
+    u, z, h = float(plume.wind_speed), float(plume.sensor_height), float(plume.release_height)
+    md = float(plume.min_distance)
+
+    def conc(x, y, log_rate, xy):
+        d = xy[0] - x
+        dd = np.maximum(d, md)
+        sy = ay * dd / np.sqrt(1.0 + by * dd)
+        sz = az * dd * (1.0 + bz * dd) ** pz
+        c = (np.exp(log_rate - 0.5 * ((xy[1] - y) / sy) ** 2 - 0.5 * ((z - h) / sz) ** 2)
+             * (1.0 + np.exp(-2.0 * z * h / sz**2)) / (2 * math.pi * u * sy * sz))
+        return np.where(d > 0, c, 0.0)
+
+    return conc, float(sensor.sigma) ** 2, float(sensor.relative) ** 2
+
+
+def exact_grid(scenario, xy, y, centre, half, cells=96):
+    """Posterior mean, sd and log-evidence on a float64 grid of ``cells^3`` over ``centre +-
+    half`` (x, y, log_rate), the prior's density included; also the largest share of the
+    posterior mass on the box's faces (small when the box holds the posterior)."""
+    conc, s2, r2 = _numpy_plume(scenario)
+    prior = scenario.prior
+    axes = [np.linspace(c - w, c + w, cells) for c, w in zip(centre, half, strict=True)]
+    gx, gy, gr = np.meshgrid(*axes, indexing="ij")
+    ll = np.zeros(gx.shape)
+    for t in range(len(y)):
+        c = conc(gx, gy, gr, xy[t])
+        var = s2 + r2 * c * c
+        ll += -0.5 * (y[t] - c) ** 2 / var - 0.5 * np.log(2 * math.pi * var)
+    (x_lo, x_hi), (y_lo, y_hi) = np.asarray(prior.bounds, float)
+    inside = (gx >= x_lo) & (gx <= x_hi) & (gy >= y_lo) & (gy <= y_hi)
+    log_prior = (-math.log((x_hi - x_lo) * (y_hi - y_lo))
+                 - 0.5 * ((gr - prior.log_rate_mean) / prior.log_rate_std) ** 2
+                 - math.log(prior.log_rate_std * math.sqrt(2 * math.pi)))
+    lp = np.where(inside, ll + log_prior, -np.inf)
+    top = lp.max()
+    w = np.exp(lp - top)
+    volume = np.prod([a[1] - a[0] for a in axes])
+    log_z = top + math.log(w.sum() * volume)
+    w = w / w.sum()
+    pts = np.stack([gx, gy, gr], -1).reshape(-1, 3)
+    mean = w.ravel() @ pts
+    sd = np.sqrt(w.ravel() @ (pts - mean) ** 2)
+    faces = max(float(np.max(np.sum(np.take(w, [0, -1], axis=a), axis=None)))
+                for a in range(3))
+    return mean, sd, log_z, faces
+
+
+def peer(scenario, figures, n=10_000, num_steps=300, repeat=3):
+    """``particles``' IBIS and this filter on the same data, in this process, alternating."""
+    import time
+
+    import particles
+    from particles import distributions as dists
+    from particles import smc_samplers as ssp
+
+    xy, y = _release(scenario, num_steps)
+    xy64, y64 = np.asarray(xy, np.float64), np.asarray(y, np.float64)
+    conc, s2, r2 = _numpy_plume(scenario)
+    prior = scenario.prior
+    (x_lo, x_hi), (y_lo, y_hi) = np.asarray(prior.bounds, float)
+
+    class PlumeModel(ssp.StaticModel):
+        def logpyt(self, theta, t):
+            c = conc(theta["x"], theta["y"], theta["log_rate"], xy64[t])
+            var = s2 + r2 * c * c
+            return -0.5 * (y64[t] - c) ** 2 / var - 0.5 * np.log(2 * math.pi * var)
+
+    peer_prior = dists.StructDist({
+        "x": dists.Uniform(x_lo, x_hi), "y": dists.Uniform(y_lo, y_hi),
+        "log_rate": dists.Normal(float(prior.log_rate_mean), float(prior.log_rate_std))})
+
+    def run_peer(seed):
+        np.random.seed(seed)  # noqa: NPY002 (particles draws from NumPy's global generator)
+        fk = ssp.IBIS(PlumeModel(data=y64, prior=peer_prior), wastefree=False)
+        alg = particles.SMC(fk=fk, N=n, verbose=False)
+        start = time.perf_counter()
+        alg.run()
+        wall = time.perf_counter() - start
+        th = np.stack([alg.X.theta[k] for k in ("x", "y", "log_rate")], -1)
+        mean = alg.W @ th
+        return wall, mean, np.sqrt(alg.W @ (th - mean) ** 2), float(alg.logLt)
+
+    state = pf.init(jax.random.key(2), scenario, n, num_steps)
+
+    def run_ours(r):
+        key = jax.random.key(3 + r)
+        start = time.perf_counter()
+        final, _ = jax.block_until_ready(pf.run(key, state, scenario, xy, y))
+        wall = time.perf_counter() - start
+        b = final.belief
+        return (wall, np.asarray(b.mean(), float), np.asarray(b.std(), float),
+                float(final.log_evidence))
+
+    run_ours(-1)  # compile
+    ours, theirs = [], []
+    for r in range(repeat):
+        ours.append(run_ours(r))
+        theirs.append(run_peer(r))
+    # The exact posterior in two passes: a coarse grid over every run's mean +- 8 sd, then a
+    # fine one over the coarse posterior's mean +- 8 of its sd (at least 2 coarse cells).
+    rows = ours + theirs
+    lo = np.min([r[1] - 8.0 * r[2] for r in rows], 0)
+    hi = np.max([r[1] + 8.0 * r[2] for r in rows], 0)
+    c_mean, c_sd, _, _ = exact_grid(scenario, xy64, y64, (lo + hi) / 2, (hi - lo) / 2, 64)
+    half = np.maximum(8.0 * c_sd, 2.0 * (hi - lo) / 63)
+    g_mean, g_sd, g_logz, faces = exact_grid(scenario, xy64, y64, c_mean, half)
+
+    def report(rows):
+        means, sds, logz = (np.array([r[i] for r in rows]) for i in (1, 2, 3))
+        walls = [r[0] for r in rows]
+        return {"wall_s": walls, "median_wall_s": float(np.median(walls)),
+                "post_mean": means.mean(0).tolist(), "post_sd": sds.mean(0).tolist(),
+                "log_evidence": logz.tolist(),
+                "max_mean_error_in_exact_sd": float(np.max(np.abs(means - g_mean) / g_sd)),
+                "max_sd_error_rel": float(np.max(np.abs(sds / g_sd - 1.0))),
+                "max_log_evidence_error": float(np.max(np.abs(logz - g_logz)))}
+
+    figures["peer"] = {
+        "particles_version": particles.__version__, "N": n, "measurements": num_steps,
+        "infomarl": report(ours), "particles_ibis": report(theirs),
+        "exact": {"post_mean": g_mean.tolist(), "post_sd": g_sd.tolist(),
+                  "log_evidence": float(g_logz), "grid_cells": 96**3,
+                  "max_face_mass": faces},
+    }
+    figures["peer"]["speedup"] = (figures["peer"]["particles_ibis"]["median_wall_s"]
+                                  / figures["peer"]["infomarl"]["median_wall_s"])
 
 
 def _filled_state(key, scenario, n, log_len):
@@ -296,6 +437,8 @@ def main(parts=("ibis", "kernels", "memory", "nonan")) -> None:
         no_nan(figures)
     if "sbc" in parts:
         sbc(figures)
+    if "peer" in parts:
+        peer(scenario, figures)
     if not {"ibis", "kernels"} & set(parts):
         emit("particle_filter", figures)
         return
