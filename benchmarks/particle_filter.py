@@ -8,7 +8,9 @@ particle_filter`` runs everything; ``python benchmarks/particle_filter.py ibis``
 The *bare formula* is the Gaussian plume and the Gaussian sensor's log-density written as one
 jitted expression (no validation, masks or guards); the *floor* every ratio below is taken
 against is the faster of it and ``Scenario.log_likelihood`` on the same 10^4 x 300 work.
-``peer`` (``python benchmarks/particle_filter.py peer``) runs the peer side by side: the
+``peer`` (``python -m benchmarks.particle_filter peer``; run as a module: ``python
+benchmarks/particle_filter.py`` puts ``benchmarks/`` first on the path, where ``coverage.py``
+shadows the package numba imports) runs the peer side by side: the
 ``particles`` library's IBIS (Chopin's; not a dependency of any extra: its metadata pins
 ``numpy<2``, which JAX cannot use, while its code runs on NumPy 2, so install it beside
 infomarl with ``pip install --no-deps particles==0.4 && pip install numba scikit-learn

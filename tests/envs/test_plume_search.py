@@ -271,6 +271,7 @@ def test_sparse_scenario_readings_are_mostly_background():
         get_scenario("dense")
 
 
+@pytest.mark.slow  # compiles a team of filters and a puff world: about a minute on 2 cores
 def test_a_puff_world_drives_the_readings():
     from infomarl.plumes import GaussianSensor, IntermittentSensor, PuffPlume, Scenario
 

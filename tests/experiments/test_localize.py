@@ -103,6 +103,7 @@ def test_out_must_not_be_an_existing_file(tmp_path, capsys):
     assert target.read_text() == "keep me"
 
 
+@pytest.mark.slow  # 20 calibration releases and two fits: ~20 s on 2 cores
 def test_the_robust_scenario_fits_the_world_it_is_calibrated_on():
     """Calibrated on the scenario's own model the fitted sensor is (nearly) the plain one;
     calibrated on the puff world it expects a mostly empty, heavy-tailed signal and the

@@ -460,6 +460,7 @@ def test_intermittent_threshold_converges_to_the_continuous_lognormal():
     assert sensor.outcome_support(10.0) == 2
 
 
+@pytest.mark.slow  # three L-BFGS fits and a Hessian: ~15-35 s on 2 cores
 def test_intermittent_fit_recovers_its_parameters():
     truth = (0.3, 1.0, 0.01, 0.5)
     base = GaussianSensor(0.05, relative=0.1)
