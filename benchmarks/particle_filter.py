@@ -16,7 +16,9 @@ shadows the package numba imports) runs the peer side by side: the
 infomarl with ``pip install --no-deps particles==0.4 && pip install numba scikit-learn
 joblib``) on the same 300 measurements
 with N = 10^4, standard IBIS (``wastefree=False``) and its default adaptive Gaussian
-random-walk moves, the likelihood in NumPy as its users write it; in the same process,
+random-walk moves, the likelihood in NumPy as its users write it (``logpyt``, and
+``loglik`` over the whole log at once rather than the default loop over ``logpyt``, so the
+moves' targets are vectorised as ours are); in the same process,
 alternating with this filter's ``run``. Both posteriors (mean, sd) and log-evidences are
 compared with an exact grid posterior (float64, 96^3 cells over +-8 sd of the posterior).
 The ``ibis`` part's ``particles_ibis_quoted_s`` is the earlier figure quoted from an issue
@@ -227,11 +229,21 @@ def peer(scenario, figures, n=10_000, num_steps=300, repeat=3):
     prior = scenario.prior
     (x_lo, x_hi), (y_lo, y_hi) = np.asarray(prior.bounds, float)
 
+    def log_density(theta, rows):
+        c = conc(theta["x"][:, None], theta["y"][:, None], theta["log_rate"][:, None],
+                 xy64[rows].T)
+        var = s2 + r2 * c * c
+        return -0.5 * (y64[rows] - c) ** 2 / var - 0.5 * np.log(2 * math.pi * var)
+
     class PlumeModel(ssp.StaticModel):
         def logpyt(self, theta, t):
-            c = conc(theta["x"], theta["y"], theta["log_rate"], xy64[t])
-            var = s2 + r2 * c * c
-            return -0.5 * (y64[t] - c) ** 2 / var - 0.5 * np.log(2 * math.pi * var)
+            return log_density(theta, slice(t, t + 1))[:, 0]
+
+        def loglik(self, theta, t=None):
+            # the whole log at once (the default sums logpyt over 0..t in a Python loop, one
+            # call per measurement at every MH step): what a user who profiles writes
+            t = self.T - 1 if t is None else t
+            return np.sum(log_density(theta, slice(0, t + 1)), axis=1)
 
     peer_prior = dists.StructDist({
         "x": dists.Uniform(x_lo, x_hi), "y": dists.Uniform(y_lo, y_hi),
