@@ -21,8 +21,8 @@ random-walk moves, the likelihood in NumPy as its users write it (``logpyt``, an
 moves' targets are vectorised as ours are); in the same process,
 alternating with this filter's ``run``. Both posteriors (mean, sd) and log-evidences are
 compared with an exact grid posterior (float64, 96^3 cells over +-8 sd of the posterior).
-The ``ibis`` part's ``particles_ibis_quoted_s`` is the earlier figure quoted from an issue
-(another session's machine), kept only to show what the side-by-side run replaces.
+A ratio against the peer is only ever taken within this run (never against a figure from
+another session or machine).
 """
 
 from __future__ import annotations
@@ -41,8 +41,6 @@ from infomarl.experiments.demo import default_scenario, lawnmower
 from infomarl.inference import particle_filter as pf
 from infomarl.plumes import SourceParams
 from infomarl.plumes.gaussian import _BRIGGS_RURAL, _BRIGGS_URBAN, _power
-
-PARTICLES_IBIS_S = 7.37  # quoted (issue), 300 measurements, N = 1e4, same CPU class
 
 
 def bare_log_likelihood(scenario):
@@ -156,8 +154,6 @@ def ibis_comparable(scenario, figures, n=10_000, num_steps=300, repeat=5):
         "floor_paired_median_ms": 1e3 * per_eval * n * num_steps,
         "scenario_loglik_1e4x300_ms": 1e3 * t_ll,
         "scenario_loglik_over_bare": t_ll / t_bare,
-        "particles_ibis_quoted_s": PARTICLES_IBIS_S,
-        "speedup_vs_quoted_ibis": PARTICLES_IBIS_S / results[""],
         "targets": {"total_s": 0.5, "over_floor": 1.3, "loglik_over_bare": 1.3},
     })
     return per_eval
