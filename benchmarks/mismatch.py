@@ -50,7 +50,9 @@ rejected as outliers.
 Run: ``python -m benchmarks mismatch`` or ``python benchmarks/mismatch.py`` (environment:
 ``MISMATCH_RELEASES`` (default 50), ``MISMATCH_PARTICLES`` (2048), ``MISMATCH_FIRST`` (first
 release index, 0), ``MISMATCH_MODELS`` (comma-separated, default ``plain,robust,meander``),
-``MISMATCH_SENSORS`` (default ``gaussian,lognormal,threshold``)). Prints one JSON line, with
+``MISMATCH_SENSORS`` (default ``gaussian,lognormal,threshold``), ``MISMATCH_WEIGHT`` (a probe,
+default 1: the robust models' log-likelihood multiplied by this power, a coarsened likelihood
+for correlated readings; not a library feature yet)). Prints one JSON line, with
 the per-release figures, so that runs over consecutive chunks of releases pool into one. On
 a loaded 2-core CPU about 10-20 s a release for each plain model, sensor and world, and
 30-60 s for each robust one (its likelihood has 17 components).
@@ -86,6 +88,14 @@ NUM_PARTICLES = int(os.environ.get("MISMATCH_PARTICLES", "2048"))
 FIRST = int(os.environ.get("MISMATCH_FIRST", "0"))
 MODELS = os.environ.get("MISMATCH_MODELS", "plain,robust,meander").split(",")
 CALIBRATION = 10  # training releases 1000 .. 1009 for the robust sensors' fit
+WEIGHT = float(os.environ.get("MISMATCH_WEIGHT", "1"))
+
+
+class _Tempered(IntermittentSensor):
+    """The probe of ``MISMATCH_WEIGHT``: the fitted sensor's log-likelihood times ``WEIGHT``."""
+
+    def log_likelihood(self, y, mean):
+        return WEIGHT * super().log_likelihood(y, mean)
 SECONDS, AGENTS, SPIN_UP_S = 300, 5, 60.0
 DETECTION = 1e-3  # g/m^3: the default sensor's noise floor
 
@@ -176,6 +186,9 @@ def main() -> None:
                 sensor = calibrate(named, draw, plume, sensor)
                 fitted[f"{name}_{model}"] = {k: float(getattr(sensor, k)) for k in (
                     "intermittency", "spread", "stray", "stray_level")}
+                if WEIGHT != 1.0:
+                    sensor = _Tempered(sensor.base, sensor.intermittency, sensor.spread,
+                                       sensor.stray, sensor.stray_level, sensor.nodes)
             scenarios[(model, name)] = Scenario(plume, sensor, named.scenario.prior)
     runs = {k: make_filter(sc) for k, sc in scenarios.items()}
     worlds = ("puff", "matched")
@@ -201,6 +214,7 @@ def main() -> None:
     wall = time.perf_counter() - start
     figures = {"releases": NUM_RELEASES, "first": FIRST, "particles": NUM_PARTICLES,
                "seconds": SECONDS, "agents": AGENTS, "wall_s": wall, "fitted": fitted,
+               "weight": WEIGHT,
                "readings_above_1mg_puff": float(np.mean(detected["puff"])),
                "readings_above_1mg_matched": float(np.mean(detected["matched"])),
                "coverage_region": "hpd: weighted Gaussian KDE of the particles' (x, y); "
