@@ -18,6 +18,7 @@ from infomarl.inference.particle_filter import FilterState
 from infomarl.plumes.base import AbstractSensor
 from infomarl.plumes.puff import PuffPlume, PuffState
 from infomarl.plumes.scenarios import START_MODES
+from infomarl.plumes.sensors import IntermittentSensor
 from infomarl.plumes.source import Scenario, SourceParams
 from infomarl.tree import take
 from infomarl.types import Array, PRNGKey
@@ -312,7 +313,8 @@ class PlumeSearch(MultiAgentEnv):
             raise TypeError(f"`world_sensor` must be an AbstractSensor, got "
                             f"{type(world_sensor).__name__}")
         if world is not None and world_sensor is None:
-            world_sensor = getattr(scenario.sensor, "base", scenario.sensor)
+            world_sensor = (scenario.sensor.base if isinstance(scenario.sensor, IntermittentSensor)
+                            else scenario.sensor)
         self.world, self.world_sensor = world, world_sensor
         if world is None:
             self.world_substeps = self.world_spin_up = 0

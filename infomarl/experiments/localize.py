@@ -384,7 +384,7 @@ def run_localize(config: LocalizeConfig = LocalizeConfig()) -> dict:
     first = config.policies[0]
     final = runs[first]["state"]
     belief = take(final.filters.belief, 0)
-    instrument = getattr(scenario.sensor, "base", scenario.sensor)  # the hardware's noise
+    instrument = env.world_sensor if env.world_sensor is not None else scenario.sensor
     noise = np.asarray(instrument.noise_std(jnp.asarray(runs[first]["measurements"])))
     png = plot_localization(
         out / "localize.png", bounds=np.asarray(scenario.prior.bounds), runs=runs,
