@@ -20,7 +20,7 @@ from infomarl.plumes.base import AbstractPlume
 from infomarl.plumes.source import SourceParams
 from infomarl.types import Array, ArrayLike
 
-__all__ = ["GaussianPlume", "STABILITY_CLASSES"]
+__all__ = ["GaussianPlume", "STABILITY_CLASSES", "taylor_meander_variance"]
 
 #: Pasquill-Gifford stability classes, from very unstable (``"A"``) to moderately stable (``"F"``).
 STABILITY_CLASSES = ("A", "B", "C", "D", "E", "F")
@@ -59,6 +59,23 @@ def _power(base: Array, exponent: float) -> Array:
     if exponent == -1.0:
         return 1.0 / base
     return base**exponent
+
+
+def taylor_meander_variance(distance: ArrayLike, wind_speed, direction_sd,
+                            direction_time) -> Array:
+    """Crosswind variance (m^2) at ``distance`` (m, >= 0) downwind of a release carried by a
+    wind of speed ``wind_speed`` (m/s) whose direction is an Ornstein-Uhlenbeck process of sd
+    ``direction_sd`` (rad) and integral time scale ``direction_time`` (s; ``inf``: the
+    short-time limit). Taylor (1921) in the small-angle limit: ``(s d)^2 h(d / (u T))``,
+    ``h(t) = 2 (t - 1 + exp(-t)) / t^2`` (``1 - t/3 + t^2/12`` near 0, where the difference
+    would cancel), i.e. ``2 (u s T)^2 (t - 1 + exp(-t))`` at travel time ``t T``."""
+    d = jnp.asarray(distance)
+    t = d / (wind_speed * direction_time)
+    small = t < 1e-2
+    safe = jnp.where(small, 1.0, t)
+    h = jnp.where(small, 1.0 - t / 3.0 + t * t / 12.0,
+                  2.0 * (safe - 1.0 + jnp.exp(-safe)) / (safe * safe))
+    return (direction_sd * d) ** 2 * h
 
 
 def _check(name: str, value, *, allow_zero: bool) -> None:
@@ -181,16 +198,10 @@ class GaussianPlume(AbstractPlume):
 
     def meander_variance(self, downwind_distance: ArrayLike) -> Array:
         """Crosswind variance (m^2) the meander adds at a downwind distance ``d`` (m, >= 0):
-        ``(wind_direction_sd * d)^2 h(d / (wind_speed * wind_direction_time))`` with
-        Taylor's ``h(t) = 2 (t - 1 + exp(-t)) / t^2``; zero for ``wind_direction_sd = 0``."""
-        d = jnp.asarray(downwind_distance)
-        t = d / (self.wind_speed * self.wind_direction_time)
-        small = t < 1e-2
-        safe = jnp.where(small, 1.0, t)
-        # 1 - t/3 + t^2/12 near 0, where t - 1 + exp(-t) would cancel
-        h = jnp.where(small, 1.0 - t / 3.0 + t * t / 12.0,
-                      2.0 * (safe - 1.0 + jnp.exp(-safe)) / (safe * safe))
-        return (self.wind_direction_sd * d) ** 2 * h
+        :func:`taylor_meander_variance` of this plume's wind; zero for
+        ``wind_direction_sd = 0``."""
+        return taylor_meander_variance(downwind_distance, self.wind_speed,
+                                       self.wind_direction_sd, self.wind_direction_time)
 
     def wind_coordinates(self, params: SourceParams, xy: ArrayLike) -> tuple[Array, Array]:
         """Downwind and crosswind coordinates of ``xy`` relative to the source.

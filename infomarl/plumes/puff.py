@@ -31,6 +31,7 @@ from infomarl._validation import (
     is_concrete,
 )
 from infomarl.plumes.base import AbstractPlume
+from infomarl.plumes.gaussian import taylor_meander_variance
 from infomarl.plumes.source import SourceParams
 from infomarl.types import Array, ArrayLike, PRNGKey
 
@@ -343,12 +344,12 @@ class PuffPlume(AbstractPlume):
     def meander_variance(self, age: ArrayLike) -> Array:
         """Variance (m^2) of a puff's crosswind offset due to the meander at ``age`` (s):
         ``u^2 var(int_0^t meander)`` = ``2 u^2 meander_sd^2 T^2 (t / T - 1 + exp(-t / T))``,
-        ``T = meander_time`` (the small-angle limit: ``sin(meander) ~ meander``)."""
-        t = jnp.maximum(jnp.asarray(age), 0.0) / self.meander_time
-        # t - 1 + exp(-t) written as t^2/2 - t^3/6 + ... near 0 (no cancellation)
-        small = t * t * (0.5 - t / 6.0 + t * t / 24.0)
-        g = jnp.where(t < 1e-2, small, t - 1.0 + jnp.exp(-t))
-        return 2.0 * (self.wind_speed * self.meander_sd * self.meander_time) ** 2 * g
+        ``T = meander_time`` (the small-angle limit: ``sin(meander) ~ meander``):
+        :func:`~infomarl.plumes.gaussian.taylor_meander_variance` at the distance the wind
+        carries the puff, ``u t``."""
+        u = self.wind_speed
+        return taylor_meander_variance(u * jnp.maximum(jnp.asarray(age), 0.0), u,
+                                       self.meander_sd, self.meander_time)
 
     def mean_sigmas(self, downwind_distance: ArrayLike) -> tuple[Array, Array]:
         """Crosswind and vertical sd (m) of the long-time-average plume at a downwind

@@ -517,7 +517,6 @@ class IntermittentSensor(AbstractSensor):
             g = probs[1] if stray else jax.nn.sigmoid(theta[0])
             return cls(base, g, jnp.exp(theta[2]), e, jnp.exp(theta[3]), nodes)
 
-        @jax.jit
         def loss(theta):
             return -jnp.mean(unpack(theta).log_likelihood(yy, m))
 
