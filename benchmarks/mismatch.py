@@ -32,11 +32,23 @@ trial at the site would give) and then held fixed for the evaluated releases 0-4
 - ``meander``: the fitted ``IntermittentSensor`` on a plume that also knows the wind's
   direction statistics, ``GaussianPlume(wind_direction_sd=0.15, wind_direction_time=30)``
   (what a wind vane beside the team measures; the puff world's meander), fitted against
-  that plume.
+  that plume;
+- ``coarsened`` (not in the default list): *site-calibrated*, as a team would set it up at
+  a site from its wind vane and tracer releases. In the puff world, ``meander``'s plume and
+  fitted sensor inside a :class:`~infomarl.plumes.CoarsenedSensor` whose weight (a power on
+  the likelihood: the readings share the meander's error, so each counts as a fraction of
+  an independent one) is set by
+  :func:`~infomarl.inference.diagnostics.coarsening_weight` from the filter's posteriors on
+  the same 10 training releases (``MISMATCH_WEIGHT_ROUNDS``, default 2, rounds: run at the
+  current weight, recompute). In the matched world, everything is calibrated on the
+  matched world's own training releases instead: the plain plume (the vane sees no meander),
+  the sensor fitted to Gaussian-plume readings, the weight from those releases.
 
-The matched control of each model reads the same plain Gaussian-plume data as ``plain``'s
-(the filter's own model, the sensor's noise), so it shows what robustness costs when the
-plume *is* the model.
+The matched control of ``plain``, ``robust`` and ``meander`` reads the same plain
+Gaussian-plume data as ``plain``'s (the filter's own model, the sensor's noise) with the
+model fitted in the puff world, so it shows what robustness costs when the plume *is* the
+model but the fit came from elsewhere; ``coarsened``'s shows what it costs when the team
+calibrates where it works.
 
 Reported per model, sensor and world: the median distance (m) from the posterior mean of (x, y) to
 the source, the median posterior sd (sqrt of the trace of the (x, y) covariance, m), and the
@@ -51,8 +63,8 @@ Run: ``python -m benchmarks mismatch`` or ``python benchmarks/mismatch.py`` (env
 ``MISMATCH_RELEASES`` (default 50), ``MISMATCH_PARTICLES`` (2048), ``MISMATCH_FIRST`` (first
 release index, 0), ``MISMATCH_MODELS`` (comma-separated, default ``plain,robust,meander``),
 ``MISMATCH_SENSORS`` (default ``gaussian,lognormal,threshold``), ``MISMATCH_WEIGHT`` (a probe,
-default 1: the robust models' log-likelihood multiplied by this power, a coarsened likelihood
-for correlated readings; not a library feature yet)). Prints one JSON line, with
+default 1: the ``robust`` and ``meander`` models' log-likelihood multiplied by this fixed
+power; ``coarsened`` sets its own), ``MISMATCH_WEIGHT_ROUNDS``). Prints one JSON line, with
 the per-release figures, so that runs over consecutive chunks of releases pool into one. On
 a loaded 2-core CPU about 10-20 s a release for each plain model, sensor and world, and
 30-60 s for each robust one (its likelihood has 17 components).
@@ -72,7 +84,9 @@ from tqdm.auto import tqdm
 from benchmarks._common import emit
 from benchmarks.coverage import rank_and_cover
 from infomarl.inference import particle_filter as pf
+from infomarl.inference.diagnostics import coarsening_weight
 from infomarl.plumes import (
+    CoarsenedSensor,
     GaussianSensor,
     IntermittentSensor,
     LogNormalSensor,
@@ -89,6 +103,9 @@ FIRST = int(os.environ.get("MISMATCH_FIRST", "0"))
 MODELS = os.environ.get("MISMATCH_MODELS", "plain,robust,meander").split(",")
 CALIBRATION = 10  # training releases 1000 .. 1009 for the robust sensors' fit
 WEIGHT = float(os.environ.get("MISMATCH_WEIGHT", "1"))
+#: Rounds of the coarsened model's weight calibration (each: the filter on every calibration
+#: release at the current weight, then ``coarsening_weight``).
+WEIGHT_ROUNDS = int(os.environ.get("MISMATCH_WEIGHT_ROUNDS", "2"))
 
 
 class _Tempered(IntermittentSensor):
@@ -114,15 +131,49 @@ def meander_plume(plume):
                        (world.meander_sd, world.meander_time))
 
 
-def calibrate(named, draw, plume, sensor) -> IntermittentSensor:
-    """``IntermittentSensor.fit`` on the training releases 1000 .. 1009 (source known)."""
+def _calibration_release(named, draw, r, world):
+    """Training release ``r``: ``(source, xy, readings' concentrations, key_noise, key_filter)``
+    in the ``world`` (``"puff"`` or ``"matched"``, the default scenario's Gaussian plume)."""
+    key_world, key_noise, key_filter = jax.random.split(
+        jax.random.fold_in(jax.random.key(0), r), 3)
+    source, xy, puff = draw(key_world)
+    conc = puff if world == "puff" else named.scenario.plume.concentration(source, xy)
+    return source, xy, conc, key_noise, key_filter
+
+
+def calibrate(named, draw, plume, sensor, world="puff") -> IntermittentSensor:
+    """``IntermittentSensor.fit`` on the training releases 1000 .. 1009 (source known) of the
+    ``world``."""
     means, ys = [], []
     for r in range(1000, 1000 + CALIBRATION):
-        key_world, key_noise, _ = jax.random.split(jax.random.fold_in(jax.random.key(0), r), 3)
-        source, xy, puff = draw(key_world)
+        source, xy, conc, key_noise, _ = _calibration_release(named, draw, r, world)
         means.append(np.asarray(plume.mean(source, xy)).ravel())
-        ys.append(np.asarray(sensor.sample(key_noise, puff)).ravel())
+        ys.append(np.asarray(sensor.sample(key_noise, conc)).ravel())
     return IntermittentSensor.fit(sensor, np.concatenate(means), np.concatenate(ys))
+
+
+def calibrate_weight(named, draw, plume, sensor, base, world="puff") -> tuple[float, list]:
+    """The ``CoarsenedSensor`` weight of ``sensor`` on ``plume`` from the training releases of
+    the ``world`` (readings drawn with ``base``): ``WEIGHT_ROUNDS`` rounds of the filter on
+    every release at the current weight, then :func:`coarsening_weight` of the (x, y)
+    posteriors' errors and covariances. Returns the weight and its value after each round."""
+    weight, trace = 1.0, []
+    for _ in range(WEIGHT_ROUNDS):
+        model = CoarsenedSensor(sensor, weight) if weight < 1.0 else sensor
+        run = make_filter(Scenario(plume, model, named.scenario.prior))
+        errors, covs = [], []
+        for r in range(1000, 1000 + CALIBRATION):
+            source, xy, conc, key_noise, key_filter = _calibration_release(named, draw, r,
+                                                                           world)
+            state, _ = run(key_filter, xy, base.sample(key_noise, conc))
+            mean, cov = _xy_moments(state.belief)
+            errors.append(mean - np.array([float(source.x), float(source.y)]))
+            covs.append(cov + 1e-12 * np.eye(2))
+        weight = coarsening_weight(np.array(errors), np.array(covs), current=weight)
+        trace.append(weight)
+        if weight == 1.0:  # calibrated at full weight: further rounds change nothing
+            break
+    return weight, trace
 
 
 def release(key, named):
@@ -160,6 +211,16 @@ def make_filter(scenario):
     return run
 
 
+def _xy_moments(belief) -> tuple[np.ndarray, np.ndarray]:
+    """The weighted mean ``[2]`` and covariance ``[2, 2]`` of the particles' (x, y), float64."""
+    params = np.asarray(belief.array(), np.float64)
+    w = np.asarray(belief.weights(), np.float64)
+    w = w / w.sum()
+    xy = params[:, :2]
+    mean = w @ xy
+    return mean, (xy - mean).T @ ((xy - mean) * w[:, None])
+
+
 def summarize(belief, source) -> tuple[float, float, bool, bool]:
     """``(error m, posterior sd m, inside the 90 % HPD region, inside the 90 % ellipse)``."""
     params = np.asarray(belief.array(), np.float64)
@@ -167,8 +228,7 @@ def summarize(belief, source) -> tuple[float, float, bool, bool]:
     w = w / w.sum()
     xy = params[:, :2]
     truth = np.array([float(source.x), float(source.y)])
-    mean = w @ xy
-    cov = (xy - mean).T @ ((xy - mean) * w[:, None])
+    mean, cov = _xy_moments(belief)
     rank, inside_ellipse = rank_and_cover(xy, w, truth)
     return float(np.linalg.norm(mean - truth)), float(np.sqrt(np.trace(cov))), rank < 0.9, \
         bool(inside_ellipse)
@@ -178,21 +238,37 @@ def main() -> None:
     named = get_scenario("default")
     gaussian_plume = named.scenario.plume
     draw = jax.jit(lambda key: release(key, named))
+    worlds = ("puff", "matched")
     scenarios, fitted = {}, {}
     for model in MODELS:
-        plume = meander_plume(gaussian_plume) if model == "meander" else gaussian_plume
-        for name, sensor in SENSORS.items():
-            if model != "plain":
-                sensor = calibrate(named, draw, plume, sensor)
-                fitted[f"{name}_{model}"] = {k: float(getattr(sensor, k)) for k in (
-                    "intermittency", "spread", "stray", "stray_level")}
-                if WEIGHT != 1.0:
-                    sensor = _Tempered(sensor.base, sensor.intermittency, sensor.spread,
-                                       sensor.stray, sensor.stray_level, sensor.nodes)
-            scenarios[(model, name)] = Scenario(plume, sensor, named.scenario.prior)
+        for name, base in SENSORS.items():
+            for world in worlds:
+                if model == "coarsened":
+                    # site-calibrated: the plume of the site's wind statistics, the sensor
+                    # fitted and the weight set on the site's own training releases
+                    plume = meander_plume(gaussian_plume) if world == "puff" else gaussian_plume
+                    sensor = calibrate(named, draw, plume, base, world)
+                    weight, trace = calibrate_weight(named, draw, plume, sensor, base, world)
+                    fitted[f"{name}_{model}_{world}"] = {
+                        **{k: float(getattr(sensor, k)) for k in (
+                            "intermittency", "spread", "stray", "stray_level")},
+                        "weight": weight, "weight_rounds": trace}
+                    sensor = CoarsenedSensor(sensor, weight)
+                else:
+                    plume = meander_plume(gaussian_plume) if model == "meander" \
+                        else gaussian_plume
+                    sensor = base
+                    if model != "plain":
+                        sensor = calibrate(named, draw, plume, base)
+                        fitted[f"{name}_{model}"] = {k: float(getattr(sensor, k)) for k in (
+                            "intermittency", "spread", "stray", "stray_level")}
+                        if WEIGHT != 1.0:
+                            sensor = _Tempered(sensor.base, sensor.intermittency,
+                                               sensor.spread, sensor.stray,
+                                               sensor.stray_level, sensor.nodes)
+                scenarios[(model, name, world)] = Scenario(plume, sensor, named.scenario.prior)
     runs = {k: make_filter(sc) for k, sc in scenarios.items()}
-    worlds = ("puff", "matched")
-    rows = {(*k, w): [] for k in scenarios for w in worlds}
+    rows = {k: [] for k in scenarios}
     outliers = dict.fromkeys(rows, 0)
     detected = {"puff": [], "matched": []}
     start = time.perf_counter()
@@ -208,7 +284,7 @@ def main() -> None:
             for world, conc in (("puff", puff), ("matched", matched)):
                 y = sensor.sample(key_sensor, conc)  # the same noise draws in both worlds
                 for model in MODELS:
-                    state, n_out = runs[(model, name)](key_filter, xy, y)
+                    state, n_out = runs[(model, name, world)](key_filter, xy, y)
                     rows[(model, name, world)].append(summarize(state.belief, source))
                     outliers[(model, name, world)] += int(n_out)
     wall = time.perf_counter() - start

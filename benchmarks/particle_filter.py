@@ -23,10 +23,22 @@ alternating with this filter's ``run``. Both posteriors (mean, sd) and log-evide
 compared with an exact grid posterior (float64, 96^3 cells over +-8 sd of the posterior).
 A ratio against the peer is only ever taken within this run (never against a figure from
 another session or machine).
+
+``accuracy`` (``python -m benchmarks.particle_filter accuracy``) is the *time to accuracy*
+on the three releases of ``ACCURACY_RELEASES`` (easy, few detections, sharp-edged): for each,
+the exact grid posterior, then this filter at N = 10^3 ... 5 x 10^4 (3 seeds) until every
+seed's posterior mean is within 0.1 exact sd, its sd within 5 % and its log-evidence within
+0.5 nat of the exact ones, and the peer (standard IBIS with its default moves, and with its
+``AdaptiveMCMCSequence``) at N = 10^4 ... 4 x 10^4 (2 seeds) until it is accurate or its wall
+time passes 20x this filter's; a peer that never gets there gives a lower bound on the
+ratio. The exact posterior's box comes from this filter's N = 5 x 10^4 runs (two passes as in
+``peer``). ``levers`` runs each of ``LEVERS`` (``FilterOptions`` variants: longer moves, the
+independent proposal, ...) on the two hard releases at N = 5 000 with 4 seeds.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import resource
 import subprocess
@@ -35,6 +47,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
 from benchmarks._common import emit, timeit
 from infomarl.experiments.demo import default_scenario, lawnmower
@@ -211,15 +224,19 @@ def exact_grid(scenario, xy, y, centre, half, cells=96):
     return mean, sd, log_z, faces
 
 
-def peer(scenario, figures, n=10_000, num_steps=300, repeat=3):
-    """``particles``' IBIS and this filter on the same data, in this process, alternating."""
+def _peer_runner(scenario, xy, y):
+    """``run(seed, n, adaptive=False) -> (wall_s, mean[3], sd[3], log_evidence)``: ``particles``'
+    standard IBIS (``wastefree=False``) on ``(xy, y)`` with the likelihood in NumPy as its
+    users write it. ``adaptive=False``: its default moves (``len_chain=10``, 9 random-walk
+    steps); ``adaptive=True``: its ``AdaptiveMCMCSequence(len_chain=30, adaptive=True)``, up
+    to 29 steps while the mean jump still grows by 10 % (what this filter's adaptive moves
+    do)."""
     import time
 
     import particles
     from particles import distributions as dists
     from particles import smc_samplers as ssp
 
-    xy, y = _release(scenario, num_steps)
     xy64, y64 = np.asarray(xy, np.float64), np.asarray(y, np.float64)
     conc, s2, r2 = _numpy_plume(scenario)
     prior = scenario.prior
@@ -245,9 +262,10 @@ def peer(scenario, figures, n=10_000, num_steps=300, repeat=3):
         "x": dists.Uniform(x_lo, x_hi), "y": dists.Uniform(y_lo, y_hi),
         "log_rate": dists.Normal(float(prior.log_rate_mean), float(prior.log_rate_std))})
 
-    def run_peer(seed):
+    def run(seed, n, adaptive=False):
         np.random.seed(seed)  # noqa: NPY002 (particles draws from NumPy's global generator)
-        fk = ssp.IBIS(PlumeModel(data=y64, prior=peer_prior), wastefree=False)
+        move = (ssp.AdaptiveMCMCSequence(len_chain=30, adaptive=True) if adaptive else None)
+        fk = ssp.IBIS(PlumeModel(data=y64, prior=peer_prior), wastefree=False, move=move)
         alg = particles.SMC(fk=fk, N=n, verbose=False)
         start = time.perf_counter()
         alg.run()
@@ -256,30 +274,64 @@ def peer(scenario, figures, n=10_000, num_steps=300, repeat=3):
         mean = alg.W @ th
         return wall, mean, np.sqrt(alg.W @ (th - mean) ** 2), float(alg.logLt)
 
-    state = pf.init(jax.random.key(2), scenario, n, num_steps)
+    run.version = particles.__version__
+    return run
 
-    def run_ours(r):
-        key = jax.random.key(3 + r)
+
+def _our_runner(scenario, xy, y, options=None):
+    """``run(seed, n) -> (wall_s, mean[3], sd[3], log_evidence)``: this filter's ``run`` from
+    ``n`` prior draws (``init`` key 2, run key ``3 + seed``), timed after compilation for
+    that ``n``."""
+    import time
+
+    compiled = set()
+
+    def run(seed, n):
+        state = pf.init(jax.random.key(2), scenario, n, len(y))
+        if n not in compiled:  # compile (and warm) once per particle count
+            jax.block_until_ready(pf.run(jax.random.key(0), state, scenario, xy, y,
+                                         options=options))
+            compiled.add(n)
         start = time.perf_counter()
-        final, _ = jax.block_until_ready(pf.run(key, state, scenario, xy, y))
+        final, _ = jax.block_until_ready(pf.run(jax.random.key(3 + seed), state, scenario,
+                                                xy, y, options=options))
         wall = time.perf_counter() - start
         b = final.belief
         return (wall, np.asarray(b.mean(), float), np.asarray(b.std(), float),
                 float(final.log_evidence))
 
-    run_ours(-1)  # compile
-    ours, theirs = [], []
-    for r in range(repeat):
-        ours.append(run_ours(r))
-        theirs.append(run_peer(r))
-    # The exact posterior in two passes: a coarse grid over every run's mean +- 8 sd, then a
-    # fine one over the coarse posterior's mean +- 8 of its sd (at least 2 coarse cells).
-    rows = ours + theirs
+    return run
+
+
+def _exact_posterior(scenario, xy, y, rows):
+    """The exact posterior in passes: a coarse grid over every run's mean +- 8 sd (``rows`` of
+    ``(wall, mean, sd, log_z)``), then a fine one over the coarse posterior's mean +- 8 of its
+    sd (at least 2 coarse cells). Returns ``(mean, sd, log_z, face_mass)``."""
+    xy64, y64 = np.asarray(xy, np.float64), np.asarray(y, np.float64)
     lo = np.min([r[1] - 8.0 * r[2] for r in rows], 0)
     hi = np.max([r[1] + 8.0 * r[2] for r in rows], 0)
     c_mean, c_sd, _, _ = exact_grid(scenario, xy64, y64, (lo + hi) / 2, (hi - lo) / 2, 64)
     half = np.maximum(8.0 * c_sd, 2.0 * (hi - lo) / 63)
-    g_mean, g_sd, g_logz, faces = exact_grid(scenario, xy64, y64, c_mean, half)
+    return exact_grid(scenario, xy64, y64, c_mean, half)
+
+
+def _accuracy(rows, exact):
+    """Each run's worst mean error (exact sd), worst relative sd error and log-evidence error."""
+    g_mean, g_sd, g_logz = exact[:3]
+    return [(float(np.max(np.abs(r[1] - g_mean) / g_sd)), float(np.max(np.abs(r[2] / g_sd - 1))),
+             float(abs(r[3] - g_logz))) for r in rows]
+
+
+def peer(scenario, figures, n=10_000, num_steps=300, repeat=3):
+    """``particles``' IBIS and this filter on the same data, in this process, alternating."""
+    xy, y = _release(scenario, num_steps)
+    run_peer = _peer_runner(scenario, xy, y)
+    run_ours = _our_runner(scenario, xy, y)
+    ours, theirs = [], []
+    for r in range(repeat):
+        ours.append(run_ours(r, n))
+        theirs.append(run_peer(r, n))
+    g_mean, g_sd, g_logz, faces = _exact_posterior(scenario, xy, y, ours + theirs)
 
     def report(rows):
         means, sds, logz = (np.array([r[i] for r in rows]) for i in (1, 2, 3))
@@ -292,7 +344,7 @@ def peer(scenario, figures, n=10_000, num_steps=300, repeat=3):
                 "max_log_evidence_error": float(np.max(np.abs(logz - g_logz)))}
 
     figures["peer"] = {
-        "particles_version": particles.__version__, "N": n, "measurements": num_steps,
+        "particles_version": run_peer.version, "N": n, "measurements": num_steps,
         "infomarl": report(ours), "particles_ibis": report(theirs),
         "exact": {"post_mean": g_mean.tolist(), "post_sd": g_sd.tolist(),
                   "log_evidence": float(g_logz), "grid_cells": 96**3,
@@ -300,6 +352,125 @@ def peer(scenario, figures, n=10_000, num_steps=300, repeat=3):
     }
     figures["peer"]["speedup"] = (figures["peer"]["particles_ibis"]["median_wall_s"]
                                   / figures["peer"]["infomarl"]["median_wall_s"])
+
+
+#: The time-to-accuracy releases: the true source ``(x, y, log_rate)`` of each, read along
+#: the 300-step sweep of ``_release``. ``easy``: 27 readings above 3 mg/m^3 (3 noise sd);
+#: ``few``: far downwind and weak, 3 such readings; ``sharp``: 0.95 m upwind of a sweep leg
+#: and 3 m inside the prior's edge, so the plume's upwind cut-off and the prior's bound give
+#: the posterior hard edges.
+ACCURACY_RELEASES = {"easy": (30.0, 55.0, 0.5), "few": (80.0, 30.0, -0.5),
+                     "sharp": (44.5, 97.0, 0.5)}
+#: What "accurate" means (the issue's): every coordinate's posterior mean within 0.1 exact sd,
+#: its sd within 5 %, the log-evidence within 0.5 nat of the exact grid posterior's.
+ACCURACY_TOLERANCES = (0.1, 0.05, 0.5)
+
+
+#: The ``FilterOptions`` the ``levers`` part compares (``docs/benchmarks.md``'s lever table).
+LEVERS = {
+    "default": {},
+    "independent": {"move": "independent"},
+    "steps_10_60": {"num_mcmc_steps": 10, "max_mcmc_steps": 60},
+    "ess_0.7": {"ess_threshold": 0.7},
+    "jump_tolerance_0.02": {"jump_tolerance": 0.02, "max_mcmc_steps": 60},
+    "steps_30": {"num_mcmc_steps": 30, "max_mcmc_steps": None},
+    "independent_steps_30": {"move": "independent", "num_mcmc_steps": 30,
+                             "max_mcmc_steps": None},
+    "steps_60": {"num_mcmc_steps": 60, "max_mcmc_steps": None},
+}
+
+
+def _accuracy_release(scenario, name, num_steps=300, reference_n=50_000):
+    """``(xy, y, exact)`` of ``ACCURACY_RELEASES[name]``: the readings along the sweep and the
+    exact posterior (its box from two of this filter's runs at ``reference_n``)."""
+    lawn = jnp.asarray(lawnmower(num_steps), jnp.float32)
+    y = scenario.simulate(jax.random.key(1), SourceParams(*ACCURACY_RELEASES[name]), lawn)
+    ref = [_our_runner(scenario, lawn, y)(s, reference_n) for s in range(2)]
+    return lawn, y, _exact_posterior(scenario, lawn, y, ref)
+
+
+def _all_accurate(acc) -> bool:
+    return all(a[0] <= ACCURACY_TOLERANCES[0] and a[1] <= ACCURACY_TOLERANCES[1]
+               and a[2] <= ACCURACY_TOLERANCES[2] for a in acc)
+
+
+def levers(scenario, figures, releases=("sharp", "few"), n=5000, seeds=4):
+    """Each of ``LEVERS`` on the hard releases at one ``N``: the share of seeds accurate, the
+    mean of each error and the median wall time."""
+    out = {"N": n, "seeds": seeds, "releases": {}}
+    for name in releases:
+        xy, y, exact = _accuracy_release(scenario, name)
+        rows_out = {}
+        for label, kwargs in tqdm(LEVERS.items(), desc=f"levers ({name})", unit="option"):
+            run = _our_runner(scenario, xy, y, pf.FilterOptions(**kwargs))
+            rows = [run(s, n) for s in range(seeds)]
+            acc = np.array(_accuracy(rows, exact))
+            rows_out[label] = {
+                "options": kwargs, "median_wall_s": float(np.median([r[0] for r in rows])),
+                "accurate_share": float(np.mean([_all_accurate([a]) for a in acc])),
+                "mean_error_in_exact_sd": float(acc[:, 0].mean()),
+                "sd_error_rel": float(acc[:, 1].mean()),
+                "log_evidence_error": float(acc[:, 2].mean())}
+        out["releases"][name] = rows_out
+    figures["levers"] = out
+
+
+def time_to_accuracy(scenario, figures, seeds=3, ours_n=(1000, 2000, 5000, 10_000, 20_000,
+                                                          50_000),
+                     peer_n=(10_000, 20_000, 40_000), peer_seeds=2, stop_ratio=20.0,
+                     num_steps=300):
+    """The wall time each side needs to be accurate on each of ``ACCURACY_RELEASES``.
+
+    For this filter, the smallest ``N`` of ``ours_n`` at which all ``seeds`` runs meet
+    ``ACCURACY_TOLERANCES`` and their median wall time. For the peer (its default moves and
+    its adaptive ones), ``peer_n`` in turn with ``peer_seeds`` runs each, until every run is
+    accurate, or until its median wall time exceeds ``stop_ratio`` x this filter's
+    time-to-accuracy (then the ratio is at least what was measured). Same process, same data,
+    the exact grid posterior as the reference.
+    """
+    out = {"tolerances": {"mean_in_exact_sd": ACCURACY_TOLERANCES[0],
+                          "sd_rel": ACCURACY_TOLERANCES[1], "log_evidence_nat":
+                          ACCURACY_TOLERANCES[2]}, "releases": {}}
+    for name, source in ACCURACY_RELEASES.items():
+        # the reference: the exact posterior, its box from this filter's largest-N runs
+        lawn, y, exact = _accuracy_release(scenario, name, num_steps, ours_n[-1])
+        run_ours, run_peer = _our_runner(scenario, lawn, y), _peer_runner(scenario, lawn, y)
+        rel = {"source": list(source), "detections_3sd": int(np.sum(np.asarray(y) > 3e-3)),
+               "exact": {"post_mean": exact[0].tolist(), "post_sd": exact[1].tolist(),
+                         "log_evidence": float(exact[2]), "max_face_mass": float(exact[3])},
+               "infomarl": [], "particles_ibis": [], "particles_ibis_adaptive": []}
+
+        t_ours = None
+        for n in ours_n:
+            rows = [run_ours(s, n) for s in range(seeds)]
+            acc = _accuracy(rows, exact)
+            rel["infomarl"].append({"N": n, "wall_s": [r[0] for r in rows], "accuracy": acc})
+            if _all_accurate(acc):
+                t_ours = float(np.median([r[0] for r in rows]))
+                break
+        rel["infomarl_time_to_accuracy_s"] = t_ours
+        for label, adaptive in (("particles_ibis", False), ("particles_ibis_adaptive", True)):
+            t_peer = None
+            for n in peer_n:
+                rows = [run_peer(s, n, adaptive) for s in range(peer_seeds)]
+                acc = _accuracy(rows, exact)
+                wall = float(np.median([r[0] for r in rows]))
+                rel[label].append({"N": n, "wall_s": [r[0] for r in rows], "accuracy": acc})
+                if _all_accurate(acc):
+                    t_peer = wall
+                    break
+                if t_ours is not None and wall > stop_ratio * t_ours:
+                    break
+            rel[f"{label}_time_to_accuracy_s"] = t_peer
+            last = rel[label][-1]
+            rel[f"{label}_ratio"] = (
+                (t_peer if t_peer is not None else float(np.median(last["wall_s"]))) / t_ours
+                if t_ours else None)
+            rel[f"{label}_ratio_is_lower_bound"] = t_peer is None
+        out["releases"][name] = rel
+        print(json.dumps({name: rel}), file=sys.stderr, flush=True)
+    out["particles_version"] = run_peer.version
+    figures["time_to_accuracy"] = out
 
 
 def _filled_state(key, scenario, n, log_len):
@@ -449,6 +620,10 @@ def main(parts=("ibis", "kernels", "memory", "nonan")) -> None:
         sbc(figures)
     if "peer" in parts:
         peer(scenario, figures)
+    if "accuracy" in parts:
+        time_to_accuracy(scenario, figures)
+    if "levers" in parts:
+        levers(scenario, figures)
     if not {"ibis", "kernels"} & set(parts):
         emit("particle_filter", figures)
         return

@@ -1,4 +1,5 @@
-"""ArviZ interop: beliefs and samples as arviz data, and summaries.
+"""ArviZ interop: beliefs and samples as arviz data, and summaries; the calibration of a
+coarsened likelihood (:func:`coarsening_weight`).
 
 ArviZ 0.x returns ``InferenceData``; ArviZ 1.x returns a ``xarray.DataTree``. Both are kept
 behind the few functions here so the rest of infomarl does not care which is installed.
@@ -17,7 +18,7 @@ from infomarl.plumes.source import PARAM_NAMES, SourceParams
 from infomarl.tree import take
 from infomarl.types import PRNGKey
 
-__all__ = ["to_inference_data", "summary", "rhat", "ess", "ARVIZ_MAJOR"]
+__all__ = ["to_inference_data", "summary", "rhat", "ess", "coarsening_weight", "ARVIZ_MAJOR"]
 
 def _az():
     """arviz, imported where it is used (``import infomarl`` does not import it)."""
@@ -115,3 +116,68 @@ def rhat(data) -> dict[str, float]:
 def ess(data) -> dict[str, float]:
     """Bulk effective sample size per source parameter."""
     return _per_variable(_az().ess(_as_data(data)))
+
+
+def coarsening_weight(errors, covariances, *, current: float = 1.0,
+                      statistic: str = "median") -> float:
+    """The likelihood power that makes posteriors calibrated on releases with a known source.
+
+    On ``R`` calibration releases (tracer trials, or simulations of the site) the posterior
+    of each has mean ``m_r`` and covariance ``S_r`` over ``d`` coordinates, and
+    ``e_r = m_r - truth_r``. For a calibrated Gaussian posterior the squared Mahalanobis
+    errors ``z_r^2 = e_r^T S_r^-1 e_r`` follow a chi-square with ``d`` degrees of freedom; a
+    posterior whose likelihood overcounts the data (correlated readings, a plume model that
+    is wrong) has ``z^2`` far larger. Raising the likelihood to a power ``w`` scales the
+    posterior covariance by about ``1 / w``, so the calibrated power is::
+
+        w = current * q_d / stat(z^2)      (clipped to (0, 1])
+
+    with ``stat`` the median (``q_d`` the chi-square median; robust to a release whose
+    posterior is far off, the default) or the mean (``q_d = d``). ``current`` is the power
+    the posteriors were computed with, so the estimate can be iterated: run at the returned
+    ``w`` and call again with ``current=w``. On data from the model itself ``z^2`` is
+    chi-square and the weight comes out near 1 (clipped at 1: the power never sharpens).
+    Use it with :class:`~infomarl.plumes.CoarsenedSensor`.
+
+    Args:
+        errors: ``[R, d]`` posterior means less the true values (any units, the
+            covariances' square roots).
+        covariances: ``[R, d, d]`` posterior covariances (positive definite).
+        current: the likelihood power of these posteriors, in ``(0, 1]``.
+        statistic: ``"median"`` (default) or ``"mean"``.
+
+    Returns:
+        The weight, a float in ``(0, 1]``.
+
+    Raises:
+        ValueError: shapes that do not match, fewer than 2 releases, non-finite values, a
+            covariance that is not positive definite, ``current`` outside ``(0, 1]`` or an
+            unknown ``statistic``.
+    """
+    from scipy import stats
+
+    e = np.asarray(errors, np.float64)
+    cov = np.asarray(covariances, np.float64)
+    if e.ndim != 2 or cov.shape != (e.shape[0], e.shape[1], e.shape[1]):
+        raise ValueError(f"`errors` must be [R, d] and `covariances` [R, d, d], got "
+                         f"{e.shape} and {cov.shape}")
+    if e.shape[0] < 2:
+        raise ValueError(f"`errors` needs at least 2 releases, got {e.shape[0]}")
+    if not (np.all(np.isfinite(e)) and np.all(np.isfinite(cov))):
+        raise ValueError("`errors` and `covariances` must be finite")
+    if not (isinstance(current, int | float) and 0 < current <= 1):
+        raise ValueError(f"`current` must be in (0, 1], got {current!r}")
+    if statistic not in ("median", "mean"):
+        raise ValueError(f"unknown `statistic` {statistic!r}; choose from ('median', 'mean')")
+    try:
+        chol = np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        raise ValueError("`covariances` must be positive definite") from None
+    white = np.linalg.solve(chol, e[..., None])[..., 0]
+    z2 = np.sum(white**2, axis=-1)
+    d = e.shape[1]
+    if statistic == "median":
+        ratio = stats.chi2.median(d) / max(float(np.median(z2)), 1e-300)
+    else:
+        ratio = d / max(float(np.mean(z2)), 1e-300)
+    return float(min(1.0, current * ratio))

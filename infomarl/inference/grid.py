@@ -534,7 +534,9 @@ def _scenario_information_gain(belief: GridBelief, scenario: Scenario, sets: Arr
 
     def one(xy):  # xy [J, 2]
         means = belief._scenario_means(scenario, xy)  # [J, *atoms]
-        lik = jnp.exp(jax.vmap(lambda v: sensor.log_likelihood(v, means))(values))  # [V, J, ...]
+        # the predictive p(y | mean): a CoarsenedSensor's weight divided out
+        lik = jnp.exp(jax.vmap(lambda v: sensor.log_likelihood(v, means))(values)
+                      / sensor.likelihood_weight)  # [V, J, ...]
         q = p
         h_cond = 0.0
         for j in range(xy.shape[0]):

@@ -8,6 +8,7 @@ from infomarl.plumes.otto import HitModel, otto_mean_hits
 from infomarl.plumes.puff import PuffPlume, PuffState
 from infomarl.plumes.scenarios import NamedScenario, get_scenario
 from infomarl.plumes.sensors import (
+    CoarsenedSensor,
     GaussianSensor,
     IntermittentSensor,
     LogNormalSensor,
@@ -25,6 +26,7 @@ __all__ = [
     "otto_mean_hits",
     "PuffPlume",
     "PuffState",
+    "CoarsenedSensor",
     "GaussianSensor",
     "IntermittentSensor",
     "LogNormalSensor",

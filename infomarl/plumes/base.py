@@ -76,6 +76,15 @@ class AbstractSensor(eqx.Module):
     def distribution(self, mean: ArrayLike) -> dist.Distribution:
         """Numpyro distribution of a measurement given the plume's mean signal ``mean``."""
 
+    @property
+    def likelihood_weight(self) -> float | Array:
+        """The power ``w`` on this sensor's likelihood in inference: :meth:`log_likelihood`
+        is ``w log p(y | mean)`` with ``p`` the density of :meth:`distribution` (the
+        predictive, what a reading is expected to be). 1 for every sensor but
+        :class:`~infomarl.plumes.CoarsenedSensor`; ``Scenario.numpyro_model`` scales its
+        observation site by it, so NUTS targets what the filter does."""
+        return 1.0
+
     @abc.abstractmethod
     def check_measurement(self, y: ArrayLike, name: str = "y") -> None:
         """Raise ``ValueError``/``TypeError`` (naming ``name``) if concrete ``y`` is invalid."""

@@ -41,6 +41,7 @@ from infomarl.plumes.base import IMPOSSIBLE_LOG_LIKELIHOOD, AbstractSensor
 from infomarl.types import Array, ArrayLike
 
 __all__ = [
+    "CoarsenedSensor",
     "GaussianSensor",
     "IntermittentSensor",
     "LogNormalSensor",
@@ -400,6 +401,9 @@ class IntermittentSensor(AbstractSensor):
             raise TypeError(f"`base` must be an AbstractSensor, got {type(self.base).__name__}")
         if isinstance(self.base, IntermittentSensor):
             raise TypeError("`base` must not itself be an IntermittentSensor")
+        if isinstance(self.base, CoarsenedSensor):
+            raise TypeError("`base` must not be a CoarsenedSensor: wrap the IntermittentSensor "
+                            "in the CoarsenedSensor instead")
         check_positive_int("nodes", self.nodes)
         _check_param("spread", self.spread, allow_zero=True)
         _check_param("stray_level", self.stray_level)
@@ -541,3 +545,93 @@ class IntermittentSensor(AbstractSensor):
         fitted = unpack(jnp.asarray(best.x, dtype))
         return cls(base, float(fitted.intermittency), float(fitted.spread),
                    float(fitted.stray), float(fitted.stray_level), nodes)
+
+
+class CoarsenedSensor(AbstractSensor):
+    """A power (coarsened) likelihood: ``base``'s log-likelihood times ``weight``.
+
+    Readings from a real plume are not independent given the source: the meandering wind
+    moves the whole plume for tens of seconds, so a minute of readings shares one error of the
+    plume model, and a likelihood that multiplies them as if independent counts that error
+    hundreds of times (a posterior far narrower than what the data support). Raising the
+    likelihood to a power ``weight < 1`` (the power or *coarsened* posterior, Miller & Dunson
+    2019, "Robust Bayesian inference via coarsening", JASA; Grünwald's safe Bayes) keeps the
+    shape of the likelihood and widens the posterior by about ``1 / weight`` in variance: each
+    reading counts as ``weight`` of one. :func:`infomarl.inference.diagnostics.coarsening_weight`
+    sets ``weight`` from calibration releases with a known source; on data from the model
+    itself it comes out near 1.
+
+    Only inference is tempered: :meth:`log_likelihood` (the particle filter, the grid belief,
+    and through :attr:`likelihood_weight` ``Scenario.numpyro_model``, so NUTS and consensus
+    Monte Carlo). What a reading is expected to be, :meth:`distribution`, :meth:`sample` and
+    the tables the expected information gain uses, stays ``base``'s: a planner's EIG is the
+    base sensor's.
+
+    Args:
+        base: any sensor (including an :class:`IntermittentSensor`).
+        weight: the power, ``> 0`` (``<= 1`` to coarsen; 1 is ``base`` itself).
+
+    Example:
+        >>> import jax.numpy as jnp
+        >>> plain = GaussianSensor(0.1)
+        >>> coarse = CoarsenedSensor(plain, weight=0.25)
+        >>> lp_plain, lp_coarse = plain.log_likelihood(0.3, 0.0), coarse.log_likelihood(0.3, 0.0)
+        >>> bool(jnp.isclose(lp_coarse, 0.25 * lp_plain))
+        True
+    """
+
+    base: AbstractSensor
+    weight: float | Array = 1.0
+
+    def __check_init__(self):
+        if not isinstance(self.base, AbstractSensor):
+            raise TypeError(f"`base` must be an AbstractSensor, got {type(self.base).__name__}")
+        if isinstance(self.base, CoarsenedSensor):
+            raise TypeError("`base` must not itself be a CoarsenedSensor: multiply the weights")
+        _check_param("weight", self.weight)
+
+    @property
+    def discrete(self) -> bool:  # type: ignore[override]
+        return self.base.discrete
+
+    @property
+    def fill_value(self) -> float:  # type: ignore[override]
+        return self.base.fill_value
+
+    @property
+    def likelihood_weight(self) -> float | Array:
+        return self.weight
+
+    def distribution(self, mean: ArrayLike) -> dist.Distribution:
+        """``base``'s distribution (the predictive; not tempered)."""
+        return self.base.distribution(mean)
+
+    def log_likelihood(self, y: ArrayLike, mean: ArrayLike) -> Array:
+        """``weight * base.log_likelihood(y, mean)``, elementwise."""
+        return jnp.asarray(self.weight) * self.base.log_likelihood(y, mean)
+
+    def sample(self, key, mean: ArrayLike) -> Array:
+        return self.base.sample(key, mean)
+
+    def noise_std(self, mean: ArrayLike) -> Array:
+        return self.base.noise_std(mean)
+
+    def check_measurement(self, y: ArrayLike, name: str = "y") -> None:
+        self.base.check_measurement(y, name)
+
+    # The expected information gain asks for the predictive: base's tables, untempered.
+    def outcome_support(self, max_mean: float | None = None,
+                        tail_eps: float = 1e-6) -> int | None:
+        return self.base.outcome_support(max_mean, tail_eps)
+
+    def noise_table(self, mean: ArrayLike) -> tuple:
+        return self.base.noise_table(mean)
+
+    def outcome_table(self, y: ArrayLike) -> tuple:
+        return self.base.outcome_table(y)
+
+    def grid_log_likelihood(self, outcomes: tuple, noise: tuple) -> Array:
+        return self.base.grid_log_likelihood(outcomes, noise)
+
+    def log_likelihood_bound(self, outcomes: tuple, noise: tuple) -> tuple | None:
+        return self.base.log_likelihood_bound(outcomes, noise)

@@ -224,8 +224,14 @@ class Scenario(eqx.Module):
 
         Sample sites ``x``, ``y``, ``log_rate`` (the source) and ``obs`` (the measurements,
         observed when ``y`` is given). Used by NUTS, prior predictive checks and nested Monte
-        Carlo EIG; its log density equals ``log_prior + log_likelihood``.
+        Carlo EIG; its log density equals ``log_prior + log_likelihood`` (with a
+        :class:`~infomarl.plumes.CoarsenedSensor`, the observed site is scaled by its weight).
         """
         params = self.prior.sample_numpyro()
         mean = self.plume.mean(params, xy)
-        numpyro.sample("obs", self.sensor.distribution(mean), obs=y)
+        weight = self.sensor.likelihood_weight
+        if y is None or (isinstance(weight, int | float) and weight == 1):
+            numpyro.sample("obs", self.sensor.distribution(mean), obs=y)
+        else:  # a CoarsenedSensor: the observed site's log density times its weight
+            with numpyro.handlers.scale(scale=weight):
+                numpyro.sample("obs", self.sensor.distribution(mean), obs=y)

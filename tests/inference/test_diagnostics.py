@@ -89,3 +89,61 @@ def test_source_params_and_bad_input():
     assert np.asarray(data["posterior"]["log_rate"]).shape == (2, 3)
     with pytest.raises(TypeError, match="data"):
         diagnostics.to_inference_data([1.0, 2.0])
+
+
+# ---------------------------------------------------------------------------------------------
+# coarsening_weight
+# ---------------------------------------------------------------------------------------------
+COV = np.array([[2.0, 0.3], [0.3, 1.0]])
+
+
+def _errors(seed, w, num=4000):
+    """``num`` posterior errors of a posterior with covariance COV whose data support COV / w:
+    the errors are N(0, COV / w), as a likelihood counted 1 / w times too often gives."""
+    chol = np.linalg.cholesky(COV)
+    rng = np.random.default_rng(seed)
+    return (chol @ rng.standard_normal((2, num))).T / np.sqrt(w), np.broadcast_to(COV, (num, 2, 2))
+
+
+@pytest.mark.parametrize("w", [0.05, 0.3, 1.0])
+@pytest.mark.parametrize("statistic", ["median", "mean"])
+def test_coarsening_weight_recovers_the_overcounting(w, statistic):
+    # z^2 ~ w^-1 chi2_2 (an exponential of mean 2 / w). The sample mean of R = 4000 has
+    # relative sd 1 / sqrt(R) = 1.6 %; the sample median's relative sd is
+    # sqrt(1/4 / R) / (f(m) m) = 1 / (sqrt(R) ln 2) = 2.3 % (f(m) = 1/4, m = 2 ln 2).
+    # Tolerance: 4 of those (plus, at w = 1, the clip at 1 only lowers an estimate above 1).
+    rel_sd = 0.016 if statistic == "mean" else 0.023
+    est = diagnostics.coarsening_weight(*_errors(0, w), statistic=statistic)
+    assert abs(est / w - 1.0) <= 4 * rel_sd and est <= 1.0, est
+
+
+def test_coarsening_weight_iterates_from_the_current_power():
+    # posteriors run at power 0.5 whose errors still say 0.2 of the data: 0.5 * 0.4 = 0.2
+    errors, cov = _errors(1, 0.4)
+    est = diagnostics.coarsening_weight(errors, cov, current=0.5)
+    assert abs(est / 0.2 - 1.0) <= 4 * 0.023, est
+    # a posterior too wide (errors smaller than it says) is never sharpened past 1
+    assert diagnostics.coarsening_weight(*_errors(2, 4.0)) == 1.0
+
+
+def test_coarsening_weight_ignores_one_wild_release():
+    errors, cov = _errors(3, 0.3, num=200)
+    errors = errors.copy()
+    errors[0] = [1e4, -1e4]  # a release whose posterior is in the wrong place altogether
+    med = diagnostics.coarsening_weight(errors, cov)
+    assert 0.2 < med < 0.45, med  # the median barely moves (R = 200: 16 % sd)
+    assert diagnostics.coarsening_weight(errors, cov, statistic="mean") < 0.01
+
+
+@pytest.mark.parametrize(("args", "kwargs", "name"), [
+    ((np.zeros((5, 2)), np.zeros((5, 3, 3))), {}, "errors"),
+    ((np.zeros((1, 2)), np.eye(2)[None]), {}, "errors"),
+    ((np.full((3, 2), np.nan), np.broadcast_to(np.eye(2), (3, 2, 2))), {}, "errors"),
+    ((np.zeros((3, 2)), np.broadcast_to(-np.eye(2), (3, 2, 2))), {}, "covariances"),
+    ((np.zeros((3, 2)), np.broadcast_to(np.eye(2), (3, 2, 2))), {"current": 0.0}, "current"),
+    ((np.zeros((3, 2)), np.broadcast_to(np.eye(2), (3, 2, 2))), {"statistic": "mode"},
+     "statistic"),
+])
+def test_coarsening_weight_rejects_bad_input(args, kwargs, name):
+    with pytest.raises(ValueError, match=f"`{name}`"):
+        diagnostics.coarsening_weight(*args, **kwargs)

@@ -49,7 +49,8 @@ def conjugate_posterior(c, y, sigma, m0, s0):
     return mean, 1.0 / precision
 
 
-@pytest.mark.parametrize("move", ["rwmh", pytest.param("hmc", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("move", ["rwmh", "independent",
+                                  pytest.param("hmc", marks=pytest.mark.slow)])
 def test_linear_gaussian_matches_closed_form(move):
     scenario = linear_scenario(sigma=0.5)
     rng = np.random.default_rng(0)
@@ -64,7 +65,8 @@ def test_linear_gaussian_matches_closed_form(move):
     mean, var = conjugate_posterior(xy[:, 0], y, 0.5, 0.5, 1.0)
     b = state.belief
     # Monte Carlo error: the resampled-and-moved cloud is correlated; we budget for an
-    # effective sample size of N / 10 = 400 (the moves mix well: acceptance ~0.3 for RWMH).
+    # effective sample size of N / 10 = 400 (the moves mix well: acceptance ~0.3 for RWMH,
+    # higher for the independent proposal on this Gaussian posterior).
     # s.e.(mean) = sd / sqrt(400) = sd / 20 -> 4 s.e. = 0.2 sd.
     # s.e.(var) / var = sqrt(2 / 400) = 0.07 -> 4 s.e. = 0.28 relative.
     sd = np.sqrt(var)
@@ -715,6 +717,7 @@ def _linear_factor(params, coeffs):
     (1, 24, {}), (3, 10, {}), (3, 2, {}),
     (1, 24, {"num_mcmc_steps": 0, "max_mcmc_steps": None}),
     pytest.param(1, 24, {"move": "hmc", "max_mcmc_steps": None}, marks=pytest.mark.slow),
+    (1, 24, {"move": "independent"}),
 ])
 def test_kept_log_target_is_the_log_target_after_moves_overflow_and_factors(
         x64, batch, capacity, options):

@@ -12,6 +12,7 @@ from scipy.special import expit
 
 from infomarl.plumes import (
     AbstractSensor,
+    CoarsenedSensor,
     GaussianSensor,
     IntermittentSensor,
     LogNormalSensor,
@@ -504,6 +505,7 @@ def test_intermittent_fit_rejects_bad_input():
     ({"nodes": 2.5}, TypeError, "nodes"),
     ({"base": "gaussian"}, TypeError, "base"),
     ({"base": IntermittentSensor(GaussianSensor(0.1))}, TypeError, "base"),
+    ({"base": CoarsenedSensor(GaussianSensor(0.1), 0.5)}, TypeError, "base"),
 ])
 def test_intermittent_invalid_arguments(kwargs, error, name):
     kwargs = {"base": GaussianSensor(0.1), **kwargs}
@@ -538,3 +540,78 @@ def test_intermittent_sensor_drives_the_filter_and_the_eig():
     res = expected_information_gain(jax.random.key(10), belief, scenario, cands, 4096)
     eig, se = np.asarray(res.eig), np.asarray(res.stderr)
     assert eig[0] > eig[1] + 4 * math.hypot(se[0], se[1]), (eig, se)
+
+
+# ---------------------------------------------------------------------------------------------
+# CoarsenedSensor: a power likelihood
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("base", [GaussianSensor(0.5, relative=0.1), LogNormalSensor(0.3, 0.1),
+                                  ThresholdSensor(1.0, softness=0.2), PoissonSensor(2.0, 0.1),
+                                  IntermittentSensor(GaussianSensor(0.1), 0.3, 1.0, 0.01, 0.5)])
+def test_coarsened_tempers_the_likelihood_not_the_predictive(base, key):
+    coarse = CoarsenedSensor(base, weight=0.3)
+    y = jnp.asarray(Y_CONT if not base.discrete else np.array([0, 1, 0, 1, 1, 0]), jnp.float32)
+    ll, ll_base = coarse.log_likelihood(y, MEAN_CONT), base.log_likelihood(y, MEAN_CONT)
+    np.testing.assert_allclose(ll, 0.3 * np.asarray(ll_base), rtol=RTOL, atol=ATOL)
+    assert coarse.likelihood_weight == 0.3 and base.likelihood_weight == 1.0
+    assert coarse.discrete == base.discrete and coarse.fill_value == base.fill_value
+    # the predictive is base's: the same draws from the same key, the same tables
+    np.testing.assert_array_equal(coarse.sample(key, MEAN_CONT), base.sample(key, MEAN_CONT))
+    np.testing.assert_array_equal(coarse.noise_std(MEAN_CONT), base.noise_std(MEAN_CONT))
+    np.testing.assert_array_equal(
+        coarse.grid_log_likelihood(coarse.outcome_table(y), coarse.noise_table(MEAN_CONT)),
+        base.grid_log_likelihood(base.outcome_table(y), base.noise_table(MEAN_CONT)))
+
+
+def test_coarsened_gaussian_posterior_is_the_wider_sensors():
+    """Closed form: a Gaussian likelihood of sd sigma to the power w is, up to a constant, the
+    Gaussian likelihood of sd sigma / sqrt(w), so the grid posteriors agree to rounding."""
+    from infomarl.inference import GridBelief
+    from infomarl.plumes import Scenario, get_scenario
+
+    named = get_scenario("default").scenario
+    coarse = Scenario(named.plume, CoarsenedSensor(GaussianSensor(0.01), 0.25), named.prior)
+    wide = Scenario(named.plume, GaussianSensor(0.02), named.prior)
+    xy = jnp.array([[60.0, 50.0], [70.0, 45.0], [80.0, 55.0]])
+    y = jnp.array([0.03, 0.01, 0.0])
+    beliefs = [GridBelief.from_prior(sc, (24, 24), log_rates=[0.0, 0.5]) for sc in (coarse, wide)]
+    for i in range(3):
+        beliefs = [b.update(sc, xy[i], y[i]) for b, sc in zip(beliefs, (coarse, wide),
+                                                                 strict=True)]
+    np.testing.assert_allclose(beliefs[0].probs(), beliefs[1].probs(), rtol=1e-4, atol=1e-7)
+    assert float(beliefs[0].entropy()) < float(
+        GridBelief.from_prior(coarse, (24, 24), log_rates=[0.0, 0.5]).entropy())
+
+
+def test_coarsened_numpyro_model_scales_the_observed_site():
+    """NUTS's target is the filter's: the model's log density is the prior's plus w times the
+    base log-likelihood (``Scenario.log_joint``), and a prior draw (no ``y``) is base's."""
+    from numpyro.infer.util import log_density
+
+    from infomarl.plumes import Scenario, SourceParams, get_scenario
+
+    named = get_scenario("default").scenario
+    scenario = Scenario(named.plume, CoarsenedSensor(named.sensor, 0.4), named.prior)
+    xy = jnp.array([[60.0, 50.0], [70.0, 45.0]])
+    y = jnp.array([0.03, 0.001])
+    params = {"x": jnp.array(40.0), "y": jnp.array(48.0), "log_rate": jnp.array(0.2)}
+    lp, _ = log_density(scenario.numpyro_model, (xy, y), {}, params)
+    src = SourceParams(*params.values())
+    expected = scenario.log_joint(src, xy, y)
+    np.testing.assert_allclose(float(lp), float(expected), rtol=1e-5)
+    plain = float(named.log_prior(src)) + float(named.log_likelihood(src, xy, y))
+    assert abs(float(lp) - plain) > 1.0  # the weight does change the target
+
+
+@pytest.mark.parametrize(("kwargs", "error", "name"), [
+    ({"weight": 0.0}, ValueError, "weight"),
+    ({"weight": -0.5}, ValueError, "weight"),
+    ({"weight": float("inf")}, ValueError, "weight"),
+    ({"weight": float("nan")}, ValueError, "weight"),
+    ({"base": "gaussian"}, TypeError, "base"),
+    ({"base": CoarsenedSensor(GaussianSensor(0.1), 0.5)}, TypeError, "base"),
+])
+def test_coarsened_invalid_arguments(kwargs, error, name):
+    kwargs = {"base": GaussianSensor(0.1), "weight": 0.5, **kwargs}
+    with pytest.raises(error, match=f"`{name}`"):
+        CoarsenedSensor(**kwargs)

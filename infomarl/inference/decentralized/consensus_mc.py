@@ -118,7 +118,9 @@ def subposterior_model(scenario: Scenario, num_agents: int, space: str = "constr
         y_safe = jnp.where(mask, y, sensor.fill_value)
         xy_safe = jnp.where(mask[..., None], xy, 0.0)
         mean = plume.mean(params, xy_safe)
-        with numpyro.handlers.mask(mask=mask):
+        # a CoarsenedSensor's weight scales the observed site as in Scenario.numpyro_model
+        with numpyro.handlers.mask(mask=mask), numpyro.handlers.scale(
+                scale=sensor.likelihood_weight):
             numpyro.sample("obs", sensor.distribution(mean), obs=y_safe)
 
     return model

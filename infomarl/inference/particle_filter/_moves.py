@@ -1,8 +1,9 @@
 """Resample-move rejuvenation: resampling, then MCMC chains targeting the log's posterior.
 
 Chains run in the unconstrained space with a random-walk Metropolis proposal scaled by the
-resampled cloud's covariance (every chain in one batched step) or blackjax's HMC, for an
-adaptive number of steps. A team moves only the filters that need it, gathered a chunk at a
+resampled cloud's covariance (every chain in one batched step), an independent
+Metropolis-Hastings proposal from a multivariate t fitted to that cloud, or blackjax's HMC,
+for an adaptive number of steps. A team moves only the filters that need it, gathered a chunk at a
 time, so a large team pays for the filters that move.
 """
 
@@ -74,6 +75,47 @@ def _random_walk_step(logdensity: Callable, scale_tril: Array, key,
     proposal = z + jax.random.normal(key_noise, z.shape, z.dtype) @ scale_tril.T
     lp_new = jax.vmap(logdensity)(proposal)
     log_ratio = lp_new - lp  # NaN only where both are -inf: never accepted
+    log_ratio = jnp.where(jnp.isnan(log_ratio), -jnp.inf, log_ratio)
+    log_u = jnp.log(jax.random.uniform(key_accept, lp.shape, lp.dtype))
+    accept = log_u < log_ratio
+    state = _ChainsState(jnp.where(accept[:, None], proposal, z),
+                         jnp.where(accept, lp_new, lp))
+    return state, jnp.exp(jnp.minimum(log_ratio, 0.0))
+
+
+#: Degrees of freedom of the independent proposal's multivariate t (``move="independent"``):
+#: heavier tails than the cloud's Gaussian, so a posterior wider than the resampled cloud (a
+#: cloud that tempering left narrow) is still reached.
+_INDEPENDENT_DOF = 5.0
+
+
+def _t_log_kernel(mean: Array, whiten: Array, z: Array) -> Array:
+    """``[n]`` the multivariate t log density (``_INDEPENDENT_DOF``, location ``mean``, scale
+    ``inv(whiten) inv(whiten)^T``) at ``z[n, d]``, up to a constant."""
+    d = z.shape[-1]
+    m = jnp.sum(((z - mean) @ whiten.T) ** 2, -1)
+    return -0.5 * (_INDEPENDENT_DOF + d) * jnp.log1p(m / _INDEPENDENT_DOF)
+
+
+def _independent_step(logdensity: Callable, mean: Array, scale_tril: Array, whiten: Array,
+                      key, state: _ChainsState) -> tuple[_ChainsState, Array]:
+    """One independent Metropolis-Hastings step of every chain at once.
+
+    Proposals are drawn from one multivariate t fitted to the resampled cloud (location its
+    mean, scale its covariance, ``_INDEPENDENT_DOF`` degrees of freedom), whatever the
+    chain's position, and accepted with ``min(1, p(z') q(z) / (p(z) q(z')))``: on a
+    posterior the cloud already resembles almost every proposal is accepted, so each step
+    is nearly a fresh draw. Returns the new state and each chain's acceptance probability.
+    """
+    key_g, key_chi, key_accept = jax.random.split(key, 3)
+    z, lp = state
+    n, d = z.shape
+    g = jax.random.normal(key_g, (n, d), z.dtype)
+    chi2 = 2.0 * jax.random.gamma(key_chi, _INDEPENDENT_DOF / 2.0, (n, 1), z.dtype)
+    proposal = mean + (g * jnp.sqrt(_INDEPENDENT_DOF / chi2)) @ scale_tril.T
+    lp_new = jax.vmap(logdensity)(proposal)
+    log_ratio = (lp_new - lp + _t_log_kernel(mean, whiten, z)
+                 - _t_log_kernel(mean, whiten, proposal))
     log_ratio = jnp.where(jnp.isnan(log_ratio), -jnp.inf, log_ratio)
     log_u = jnp.log(jax.random.uniform(key_accept, lp.shape, lp.dtype))
     accept = log_u < log_ratio
@@ -183,8 +225,12 @@ def _resample_move(cfg: _Config, bucket: Array, scenario: Scenario, key, params:
     chol = jnp.linalg.cholesky(cov)
     whiten = jax.scipy.linalg.solve_triangular(chol, jnp.eye(3, dtype=dtype), lower=True)
     s = cfg.step_scale * jnp.exp(log_step_scale)
-    if cfg.move == "rwmh":
-        step_fn = partial(_random_walk_step, logdensity, s * chol)
+    if cfg.move in ("rwmh", "independent"):
+        if cfg.move == "rwmh":
+            step_fn = partial(_random_walk_step, logdensity, s * chol)
+        else:  # the proposal's scale is the cloud's covariance times s^2
+            step_fn = partial(_independent_step, logdensity, jnp.mean(z, 0), s * chol,
+                              whiten / s)
         # The kept log target saves the chains' initial pass over the log.
         states = (_random_walk_init(logdensity, z) if target is None
                   else _ChainsState(z, target[idx]))

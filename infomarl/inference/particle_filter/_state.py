@@ -17,7 +17,7 @@ from infomarl.plumes.source import Scenario, SourceParams, SourcePrior
 from infomarl.types import Array, ArrayLike
 
 #: The MCMC rejuvenation moves (``FilterOptions.move``).
-MOVE_METHODS = ("rwmh", "hmc")
+MOVE_METHODS = ("rwmh", "independent", "hmc")
 #: Estimators of ``UpdateInfo.information_gain`` (``FilterOptions.gain_estimator``).
 GAIN_ESTIMATORS = ("stages", "posterior")
 
@@ -131,14 +131,18 @@ class FilterOptions:
         jump_tolerance: the relative growth of the mean squared jump below which adaptive
             moves stop (> 0).
         move: ``"rwmh"`` (random-walk Metropolis with covariance ``s^2 * Sigma`` where
-            ``Sigma`` is the particle covariance in unconstrained space) or ``"hmc"``
-            (inverse mass matrix ``Sigma``).
+            ``Sigma`` is the particle covariance in unconstrained space), ``"independent"``
+            (independent Metropolis-Hastings: every proposal drawn from one multivariate t
+            with 5 degrees of freedom, location the cloud's mean and scale ``s^2 * Sigma``,
+            whatever the chain's position; on a posterior close to the cloud's shape nearly
+            every step is a fresh draw) or ``"hmc"`` (inverse mass matrix ``Sigma``).
         resampling: ``"systematic"``, ``"stratified"``, ``"multinomial"`` or ``"residual"``.
-        step_scale: initial ``s`` (RWMH default ``2.38 / sqrt(3)``; HMC step size, default
-            ``0.5``), multiplied by ``exp(state.log_step_scale)``.
+        step_scale: initial ``s`` (RWMH default ``2.38 / sqrt(3)``; independent default
+            ``1``; HMC step size, default ``0.5``), multiplied by
+            ``exp(state.log_step_scale)``.
         num_integration_steps: leapfrog steps per HMC move.
         target_acceptance: acceptance the step scale adapts towards (default RWMH 0.3,
-            HMC 0.7).
+            HMC 0.7; the independent proposal does not adapt its scale).
         adapt_step: adapt ``log_step_scale`` by ``0.5 * (acceptance - target)`` per move.
         max_tempering_stages: at most this many stages per measurement (>= 1); the last one
             takes whatever of the likelihood is left. ``1`` disables tempering.
@@ -263,13 +267,15 @@ def _config(opts: FilterOptions, factor_fn: Callable | None) -> _Config:
     """Resolve ``opts`` (validated) into the :class:`_Config` the stages take."""
     step_scale = opts.step_scale
     if step_scale is None:
-        step_scale = 2.38 / 3**0.5 if opts.move == "rwmh" else 0.5
+        step_scale = {"rwmh": 2.38 / 3**0.5, "independent": 1.0}.get(opts.move, 0.5)
     target_acceptance = opts.target_acceptance
     if target_acceptance is None:
         target_acceptance = 0.3 if opts.move == "rwmh" else 0.7
+    # the independent proposal is the cloud's own shape: its scale does not adapt
+    adapt_step = opts.adapt_step and opts.move != "independent"
     return _Config(float(opts.ess_threshold), get_resampler(opts.resampling), opts.move,
                    opts.mcmc_step_range, opts.jump_tolerance, opts.num_integration_steps,
-                   step_scale, target_acceptance, opts.adapt_step, opts.max_tempering_stages,
+                   step_scale, target_acceptance, adapt_step, opts.max_tempering_stages,
                    opts.gain_estimator, factor_fn)
 
 
