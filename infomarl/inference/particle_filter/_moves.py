@@ -74,12 +74,19 @@ def _random_walk_step(logdensity: Callable, scale_tril: Array, key,
     z, lp = state
     proposal = z + jax.random.normal(key_noise, z.shape, z.dtype) @ scale_tril.T
     lp_new = jax.vmap(logdensity)(proposal)
-    log_ratio = lp_new - lp  # NaN only where both are -inf: never accepted
+    return _metropolis(key_accept, state, proposal, lp_new, lp_new - lp)
+
+
+def _metropolis(key, state: _ChainsState, proposal: Array, lp_new: Array,
+                log_ratio: Array) -> tuple[_ChainsState, Array]:
+    """Accept each chain's ``proposal`` with probability ``min(1, exp(log_ratio))`` (a NaN
+    ratio, both densities ``-inf``, is never accepted): the new state and the acceptance
+    probabilities."""
     log_ratio = jnp.where(jnp.isnan(log_ratio), -jnp.inf, log_ratio)
-    log_u = jnp.log(jax.random.uniform(key_accept, lp.shape, lp.dtype))
+    log_u = jnp.log(jax.random.uniform(key, state.logdensity.shape, state.logdensity.dtype))
     accept = log_u < log_ratio
-    state = _ChainsState(jnp.where(accept[:, None], proposal, z),
-                         jnp.where(accept, lp_new, lp))
+    state = _ChainsState(jnp.where(accept[:, None], proposal, state.position),
+                         jnp.where(accept, lp_new, state.logdensity))
     return state, jnp.exp(jnp.minimum(log_ratio, 0.0))
 
 
@@ -116,12 +123,7 @@ def _independent_step(logdensity: Callable, mean: Array, scale_tril: Array, whit
     lp_new = jax.vmap(logdensity)(proposal)
     log_ratio = (lp_new - lp + _t_log_kernel(mean, whiten, z)
                  - _t_log_kernel(mean, whiten, proposal))
-    log_ratio = jnp.where(jnp.isnan(log_ratio), -jnp.inf, log_ratio)
-    log_u = jnp.log(jax.random.uniform(key_accept, lp.shape, lp.dtype))
-    accept = log_u < log_ratio
-    state = _ChainsState(jnp.where(accept[:, None], proposal, z),
-                         jnp.where(accept, lp_new, lp))
-    return state, jnp.exp(jnp.minimum(log_ratio, 0.0))
+    return _metropolis(key_accept, state, proposal, lp_new, log_ratio)
 
 
 def _hmc_init(logdensity: Callable, z: Array):
