@@ -347,7 +347,26 @@ class ThresholdSensor(AbstractSensor):
         return 0.0, 0.0
 
 
-class IntermittentSensor(AbstractSensor):
+class _WrappedSensor(AbstractSensor):
+    """A sensor built around another, ``base``: its outcomes (``discrete``, ``fill_value``) and
+    the readings it accepts are ``base``'s."""
+
+    base: AbstractSensor
+
+    @property
+    def discrete(self) -> bool:  # type: ignore[override]
+        """The base sensor's (a mixture or a power of detections is about detections)."""
+        return self.base.discrete
+
+    @property
+    def fill_value(self) -> float:  # type: ignore[override]
+        return self.base.fill_value
+
+    def check_measurement(self, y: ArrayLike, name: str = "y") -> None:
+        self.base.check_measurement(y, name)
+
+
+class IntermittentSensor(_WrappedSensor):
     """A robust observation model for intermittent plumes: any sensor read at an
     instantaneous signal that is mostly zero, occasionally far above the mean, and now and
     then present where the plume's mean says there is nothing.
@@ -420,15 +439,6 @@ class IntermittentSensor(AbstractSensor):
                 raise ValueError("`intermittency + stray` must be <= 1, got "
                                  f"{self.intermittency!r} + {self.stray!r}")
 
-    @property
-    def discrete(self) -> bool:  # type: ignore[override]
-        """The base sensor's: a mixture of detections is a detection."""
-        return self.base.discrete
-
-    @property
-    def fill_value(self) -> float:  # type: ignore[override]
-        return self.base.fill_value
-
     def _has_stray(self) -> bool:
         return not (is_concrete(self.stray) and bool(np.all(np.asarray(self.stray) == 0)))
 
@@ -470,8 +480,6 @@ class IntermittentSensor(AbstractSensor):
     def noise_std(self, mean: ArrayLike) -> Array:
         return self.distribution(mean).variance ** 0.5
 
-    def check_measurement(self, y: ArrayLike, name: str = "y") -> None:
-        self.base.check_measurement(y, name)
 
     @classmethod
     def fit(cls, base: AbstractSensor, mean: ArrayLike, y: ArrayLike, *, nodes: int = 8,
@@ -547,7 +555,7 @@ class IntermittentSensor(AbstractSensor):
                    float(fitted.stray), float(fitted.stray_level), nodes)
 
 
-class CoarsenedSensor(AbstractSensor):
+class CoarsenedSensor(_WrappedSensor):
     """A power (coarsened) likelihood: ``base``'s log-likelihood times ``weight``.
 
     Readings from a real plume are not independent given the source: the meandering wind
@@ -591,14 +599,6 @@ class CoarsenedSensor(AbstractSensor):
         _check_param("weight", self.weight)
 
     @property
-    def discrete(self) -> bool:  # type: ignore[override]
-        return self.base.discrete
-
-    @property
-    def fill_value(self) -> float:  # type: ignore[override]
-        return self.base.fill_value
-
-    @property
     def likelihood_weight(self) -> float | Array:
         return self.weight
 
@@ -616,8 +616,6 @@ class CoarsenedSensor(AbstractSensor):
     def noise_std(self, mean: ArrayLike) -> Array:
         return self.base.noise_std(mean)
 
-    def check_measurement(self, y: ArrayLike, name: str = "y") -> None:
-        self.base.check_measurement(y, name)
 
     # The expected information gain asks for the predictive: base's tables, untempered.
     def outcome_support(self, max_mean: float | None = None,
